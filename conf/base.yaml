@@ -1,0 +1,23 @@
+# Defaults every experiment inherits (experiments name this file in inherit_from).
+# Component groups pick a registered component by name; each component's own keys and defaults
+# are documented in its config dataclass and in conf/<group>/<name>.yaml.
+seed: 0
+device: auto
+dataset:
+  name: synthetic
+  scene: diorama
+tracker:
+  name: oracle
+covariance:
+  name: marginal
+mapper:
+  name: nerf
+trainer:
+  max_steps: 1000
+  max_time_s: 120
+  frames_per_step: 1
+  eval_every_s: 10
+eval:
+  protocols: [train_views, held_out]
+  held_out_stride: 5
+  schedule_views: 4

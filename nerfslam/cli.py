@@ -1,0 +1,122 @@
+"""``nerfslam-exp``: run an experiment sweep (the default), rebuild a report, or work with data.
+
+    nerfslam-exp conf/ablation_depth.yaml [dotted.overrides ...] [--out DIR] [--jobs N]
+                 [--variant NAME ...] [--dry-run] [--force] [--launcher local|submitit]
+    nerfslam-exp report results/ablation_depth
+    nerfslam-exp data synth --scene diorama --out DIR
+    nerfslam-exp data preview DIR --format replica
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from nerfslam.config.errors import ConfigError
+
+SUBCOMMANDS = ("run", "report", "data")
+
+
+def _add_run(subparsers) -> None:
+    p = subparsers.add_parser(
+        "run", help="run an experiment sweep (the default subcommand)",
+        description="Expand the experiment's sweep into runs, skip the finished ones, run the rest and write "
+                    "tables and convergence plots into the output folder.",
+    )
+    p.add_argument("config", help="experiment YAML, e.g. conf/ablation_depth.yaml")
+    p.add_argument("overrides", nargs="*", help="dotted overrides applied to every run, e.g. mapper.depth_loss=raw "
+                   "trainer.max_time_s=30; GROUP=NAME loads conf/GROUP/NAME.yaml (e.g. dataset=replica)")
+    p.add_argument("--out", type=Path, help="experiment folder (default results/<experiment name>)")
+    p.add_argument("--jobs", type=int, default=1, help="runs in parallel, each in its own process (0: in this process)")
+    p.add_argument("--variant", action="append", default=[], metavar="NAME",
+                   help="run only variants whose label or run id matches (repeatable, globs allowed)")
+    p.add_argument("--dry-run", action="store_true", help="list each run's id, label and differences; run nothing")
+    p.add_argument("--force", action="store_true", help="rerun runs that already finished")
+    p.add_argument("--launcher", choices=("local", "submitit"), default="local",
+                   help="local processes, or submitit (SLURM when available)")
+    p.add_argument("--cluster", choices=("auto", "local", "slurm"), default="auto",
+                   help="submitit executor (local: submitit's local executor, for tests)")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from nerfslam.config.sweep import load_experiment
+    from nerfslam.engine.experiment import run_experiment, select
+
+    experiment = load_experiment(args.config, args.overrides)
+    runs = select(experiment.runs, args.variant)
+    out = args.out or Path("results") / experiment.name
+    if args.dry_run:
+        print(f"experiment {experiment.name}: {len(runs)} run(s) into {out}")
+        for spec in runs:
+            print(f"- {spec.run_id}  [{spec.label}]  hash {spec.config_hash}")
+            for key, (_, value) in sorted(spec.differences(experiment.base).items()):
+                print(f"    {key} = {value!r}")
+        return 0
+    cluster = None if args.cluster == "auto" else args.cluster
+    outcomes = run_experiment(experiment, out, args.variant, args.jobs, args.force, args.launcher, cluster)
+    failed = [o.run_id for o in outcomes if not o.ok]
+    if failed:
+        print(f"{len(failed)} of {len(outcomes)} runs failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    print(f"all {len(outcomes)} runs finished; results in {out}")
+    return 0
+
+
+def _add_report(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report", help="rebuild the tables and plots of a (partly) finished sweep",
+        description="Read DIR/runs/*/results.json and metrics.csv and write table.md, table.tex, table.csv, "
+                    "convergence.png and convergence.svg into DIR.",
+    )
+    p.add_argument("dir", type=Path, help="experiment folder, e.g. results/ablation_depth")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from nerfslam.report import write_report
+
+    if not (args.dir / "runs").is_dir():
+        print(f"{args.dir}: no runs/ folder here; is this an experiment folder?", file=sys.stderr)
+        return 2
+    for path in write_report(args.dir):
+        print(f"wrote {path}")
+    return 0
+
+
+def _add_data(subparsers) -> None:
+    p = subparsers.add_parser("data", help="generate synthetic scenes, preview datasets",
+                              description="Work with datasets: generate a synthetic scene, preview a folder.")
+    from nerfslam.data.commands import add_data_commands
+
+    add_data_commands(p.add_subparsers(dest="data_command", required=True, metavar="{synth,preview}"))
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="nerfslam-exp",
+        description="Run NeRF-SLAM experiments from YAML: tracker -> covariances -> mapper, sweeps, tables and plots. "
+                    "`nerfslam-exp CONFIG ...` is short for `nerfslam-exp run CONFIG ...`.",
+    )
+    subparsers = p.add_subparsers(dest="command", required=True, metavar="{run,report,data}")
+    _add_run(subparsers)
+    _add_report(subparsers)
+    _add_data(subparsers)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help"):
+        argv.insert(0, "run")
+    args = parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, ValueError, FileNotFoundError) as err:
+        print(f"nerfslam-exp: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

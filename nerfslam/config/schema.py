@@ -1,0 +1,89 @@
+"""The run configuration: fixed sections as dataclasses, components selected by name.
+
+A run config is what one run of tracker -> covariances -> mapper needs.  The component groups
+(``dataset``, ``tracker``, ``covariance``, ``mapper``) hold the registered component's own config
+dataclass (see :mod:`nerfslam.config.registry`); the other sections are fixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal
+
+
+
+@dataclasses.dataclass
+class TrainerConfig:
+    """The run loop: how frames reach the tracker and how long the mapper works."""
+
+    max_steps: int = 1000
+    """Mapper steps at most (after the last frame was tracked, the run stops at either budget)."""
+    max_time_s: float = 0.0
+    """Mapping-time budget in seconds, excluding evaluation; 0 = no time limit."""
+    frames_per_step: int = 1
+    """Frames fed to the tracker before each mapper step (tracking and mapping interleave as in the
+    real-time system); 0 tracks the whole sequence before mapping starts."""
+    eval_every_steps: int = 0
+    """Evaluate every this many mapper steps (0 = off); the end of a run always evaluates."""
+    eval_every_s: float = 0.0
+    """Evaluate every this many seconds of mapping time (0 = off)."""
+    progress: bool = True
+    """Show a progress bar when attached to a terminal."""
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """Which views are rendered and compared to ground truth, and at what resolution."""
+
+    protocols: list[str] = dataclasses.field(default_factory=lambda: ["train_views", "held_out"])
+    """Protocols to report: ``train_views`` (keyframes from refined poses) and ``held_out``
+    (non-keyframes from ground-truth poses mapped into the map by the Sim(3) alignment)."""
+    width: int = 0
+    """Evaluation resolution (0 = the dataset's); intrinsics are scaled to it."""
+    height: int = 0
+    """Evaluation height (0 = the dataset's)."""
+    held_out_stride: int = 5
+    """Evaluate every this-many-th non-keyframe frame in ``held_out``."""
+    max_views: int = 0
+    """Most views per protocol in the final evaluation, evenly spread (0 = all)."""
+    schedule_views: int = 4
+    """Views per protocol in the evaluations during the run (convergence curves); cheaper than the
+    final one, evenly spread."""
+
+
+@dataclasses.dataclass
+class LogConfig:
+    """What a run writes besides metrics.csv and results.json."""
+
+    tensorboard: bool = True
+    """Write TensorBoard event files when tensorboard is installed."""
+    save_renders: bool = False
+    """Save the final evaluation renders as PNG under ``renders/``."""
+    save_mapper: bool = True
+    """Let the mapper write its artefacts (mesh, checkpoint) into the run folder."""
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """One run: the experiment it belongs to, the components, and the fixed sections."""
+
+    name: str = "experiment"
+    """Experiment name: the default output folder is ``results/<name>``."""
+    description: str = ""
+    """Free text shown in reports."""
+    seed: int = 0
+    """Seeds python, numpy and torch at the start of the run."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where tensors live: ``auto`` picks CUDA when present."""
+    threads: int = 0
+    """torch intra-op threads (0 = torch's default)."""
+    plugins: list[str] = dataclasses.field(default_factory=list)
+    """Modules imported before the config is validated, so that the components they register can be
+    named (e.g. ``[my_lab.trackers]``); they must be importable (installed or on PYTHONPATH)."""
+    dataset: Any = None
+    tracker: Any = None
+    covariance: Any = None
+    mapper: Any = None
+    trainer: TrainerConfig = dataclasses.field(default_factory=TrainerConfig)
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    log: LogConfig = dataclasses.field(default_factory=LogConfig)

@@ -1,0 +1,1 @@
+"""Frames and sequences, the dataset formats and the synthetic benchmark."""

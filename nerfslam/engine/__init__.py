@@ -1,0 +1,1 @@
+"""The run loop, callbacks, loggers and launchers."""

@@ -1,0 +1,50 @@
+"""Lightning-style hooks the run loop calls; loggers and the progress bar are callbacks."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from nerfslam.tracking.packet import KeyframePacket
+
+
+@dataclasses.dataclass
+class RunState:
+    """What the loop knows at any moment; passed to every hook."""
+
+    run_dir: Path
+    run_id: str
+    label: str
+    run_index: int = 0
+    """Position of this run in the sweep (for 'run i/N' displays)."""
+    run_count: int = 1
+    step: int = 0
+    """Mapper steps taken."""
+    mapping_s: float = 0.0
+    """Seconds spent in mapper steps (evaluation excluded)."""
+    tracking_s: float = 0.0
+    frames_tracked: int = 0
+    frame_count: int = 0
+    keyframes: int = 0
+    keyframe_ids: set[int] = dataclasses.field(default_factory=set)
+    packets: int = 0
+    tracking_done: bool = False
+    last_stats: dict[str, float] = dataclasses.field(default_factory=dict)
+    last_metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+class Callback:
+    """Base class: override the hooks you need; each receives the :class:`RunState`."""
+
+    def on_run_start(self, state: RunState) -> None: ...
+
+    def on_keyframe(self, state: RunState, packet: KeyframePacket) -> None: ...
+
+    def on_step_end(self, state: RunState, stats: dict[str, float]) -> None: ...
+
+    def on_evaluate(self, state: RunState, metrics: dict[str, Any]) -> None: ...
+
+    def on_run_end(self, state: RunState) -> None: ...
+
+    def on_exception(self, state: RunState, error: BaseException) -> None: ...

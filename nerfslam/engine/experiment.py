@@ -1,0 +1,66 @@
+"""Run a sweep: pick the runs, skip the finished ones, launch the rest, write the report."""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import logging
+from pathlib import Path
+
+from nerfslam.config.sweep import Experiment, RunSpec
+from nerfslam.engine.launchers import Outcome, launch_local, launch_submitit
+
+log = logging.getLogger(__name__)
+
+
+def select(runs: list[RunSpec], patterns: list[str]) -> list[RunSpec]:
+    """Runs whose label or id matches any of ``patterns`` (globs allowed); all when none given."""
+    if not patterns:
+        return list(runs)
+    chosen = [r for r in runs if any(fnmatch.fnmatchcase(r.label, p) or fnmatch.fnmatchcase(r.run_id, p) for p in patterns)]
+    if not chosen:
+        known = ", ".join(f"{r.label!r} ({r.run_id})" for r in runs)
+        raise ValueError(f"--variant {' '.join(patterns)}: matches no run; runs are {known}")
+    return chosen
+
+
+def is_finished(spec: RunSpec, run_dir: Path) -> bool:
+    """True when ``run_dir`` holds a ``results.json`` written for this exact config."""
+    try:
+        return json.loads((run_dir / "results.json").read_text()).get("config_hash") == spec.config_hash
+    except (OSError, ValueError):
+        return False
+
+
+def run_experiment(experiment: Experiment, out: Path, patterns: list[str] = (), jobs: int = 1, force: bool = False,
+                   launcher: str = "local", cluster: str | None = None, echo=print) -> list[Outcome]:
+    """Run the selected runs of ``experiment`` under ``out/runs/`` and rebuild ``out``'s report.
+
+    Returns one outcome per selected run (finished ones skipped count as ok).
+    """
+    from nerfslam.report import write_report
+
+    runs = select(experiment.runs, list(patterns))
+    out.mkdir(parents=True, exist_ok=True)
+    todo, outcomes = [], []
+    for spec in runs:
+        run_dir = out / "runs" / spec.run_id
+        if not force and is_finished(spec, run_dir):
+            echo(f"skip {spec.run_id} ({spec.label}): finished")
+            outcomes.append(Outcome(spec.run_id, True, "skipped"))
+        else:
+            todo.append((spec, run_dir))
+    if todo:
+        echo(f"running {len(todo)} of {len(runs)} runs of {experiment.name} into {out}")
+        if launcher == "local":
+            outcomes += launch_local(todo, jobs)
+        elif launcher == "submitit":
+            outcomes += launch_submitit(todo, out / "submitit", cluster)
+        else:
+            raise ValueError(f"--launcher {launcher!r}: unknown; use local or submitit")
+    for path in write_report(out):
+        echo(f"wrote {path}")
+    failed = [o for o in outcomes if not o.ok]
+    for outcome in failed:
+        echo(f"FAILED {outcome.run_id}: {outcome.message}")
+    return outcomes

@@ -1,0 +1,161 @@
+"""``run(spec, run_dir)``: one run of tracker -> covariances -> mapper, and everything it writes.
+
+The run folder holds ``config.yaml`` (fully resolved), ``log.txt``, ``metrics.csv``, the mapper's
+artefacts, ``trajectory.txt`` (keyframes, TUM format) and, written last and atomically,
+``results.json``; a failed run leaves ``error.txt`` with the traceback instead.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import random
+import resource
+import shutil
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+import nerfslam
+from nerfslam.config.registry import build
+from nerfslam.config.sweep import RunSpec, config_dict
+from nerfslam.engine.callbacks import Callback, RunState
+from nerfslam.engine.loggers import CSVLogger, ProgressBar, TensorBoardLogger, TextLog
+from nerfslam.engine.trainer import Trainer
+from nerfslam.eval.protocols import Evaluator
+
+log = logging.getLogger("nerfslam")
+
+
+def atomic_write(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary name and a rename: never a half file."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device: cuda was asked for but torch sees no CUDA device")
+    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def versions() -> dict[str, str]:
+    import cv2
+    import skimage
+
+    return {
+        "nerfslam": nerfslam.__version__, "python": sys.version.split()[0], "torch": torch.__version__,
+        "numpy": np.__version__, "opencv": cv2.__version__, "scikit-image": skimage.__version__,
+        "platform": platform.platform(), "cuda": torch.version.cuda or "none",
+    }
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _attach_log(run_dir: Path) -> logging.Handler:
+    handler = logging.FileHandler(run_dir / "log.txt")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.DEBUG)
+    return handler
+
+
+def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
+        extra_callbacks: list[Callback] = ()) -> Path:
+    """Execute one run into ``run_dir`` (emptied first) and return ``run_dir``.
+
+    Raises whatever the run raised, after writing ``error.txt``.
+    """
+    run_dir = Path(run_dir)
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    handler = _attach_log(run_dir)
+    wall_start = time.perf_counter()
+    try:
+        cfg = spec.config
+        atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config_dict(cfg))))
+        seed_everything(cfg.seed)
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        device = resolve_device(cfg.device)
+        log.info("run %s on %s, config hash %s", spec.run_id, device, spec.config_hash)
+
+        sequence = build("dataset", cfg.dataset)
+        covariance = build("covariance", cfg.covariance)
+        tracker = build("tracker", cfg.tracker, intrinsics=sequence.intrinsics, ground_truth=sequence.ground_truth,
+                        covariance=covariance, seed=cfg.seed, device=device)
+        # Ground-truth bounds only where the tracker's map frame is the world frame (oracles);
+        # otherwise the mapper finds its bounds from the packets.
+        bounds = sequence.ground_truth.bounds() if getattr(tracker, "map_frame_is_world", False) else None
+        mapper = build("mapper", cfg.mapper, seed=cfg.seed, device=device, bounds=bounds)
+        evaluator = Evaluator(sequence, cfg.eval, device)
+
+        callbacks: list[Callback] = [TextLog(), CSVLogger()]
+        if cfg.log.tensorboard and TensorBoardLogger.available():
+            callbacks.append(TensorBoardLogger())
+        if cfg.trainer.progress and ProgressBar.wanted():
+            callbacks.append(ProgressBar(cfg.trainer.max_steps))
+        callbacks.extend(extra_callbacks)
+        state = RunState(run_dir=run_dir, run_id=spec.run_id, label=spec.label, run_index=run_index, run_count=run_count)
+        metrics = Trainer(cfg.trainer, callbacks).fit(state, sequence, tracker, mapper, evaluator)
+
+        if cfg.log.save_mapper:
+            mapper.save(run_dir)
+        _write_trajectory(run_dir / "trajectory.txt", sequence, *mapper.keyframe_poses())
+        results = {
+            "run_id": spec.run_id, "variant": spec.label, "sweep_index": spec.sweep_index, "grid": spec.grid,
+            "scene": sequence.name, "experiment": cfg.name, "config_hash": spec.config_hash, "status": "ok",
+            "metrics": metrics,
+            "steps": state.step, "keyframes": state.keyframes, "frames": state.frames_tracked,
+            "timing": {"tracking_s": state.tracking_s, "mapping_s": state.mapping_s,
+                       "wall_s": time.perf_counter() - wall_start},
+            "peak_rss_mb": peak_rss_mb(), "device": str(device), "versions": versions(),
+        }
+        atomic_write(run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
+        log.info("results written to %s", run_dir / "results.json")
+        return run_dir
+    except BaseException:
+        atomic_write(run_dir / "error.txt", traceback.format_exc())
+        log.exception("run %s failed", spec.run_id)
+        raise
+    finally:
+        log.removeHandler(handler)
+        handler.close()
+
+
+def _write_trajectory(path: Path, sequence: Any, frame_ids: torch.Tensor, poses: torch.Tensor) -> None:
+    """The keyframe trajectory in TUM format (evo reads it), timestamps from the sequence."""
+    from nerfslam.data.formats.tum import write_tum_trajectory
+
+    stamps = np.array([sequence[int(i)].timestamp for i in frame_ids])
+    write_tum_trajectory(path, stamps, poses.double().numpy())
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value

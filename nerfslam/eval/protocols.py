@@ -1,0 +1,142 @@
+"""The two evaluation protocols (DESIGN.md section 6): which views are rendered, from which poses.
+
+- ``train_views``: keyframes rendered from the mapper's (refined) poses, compared with the input
+  image and the ground-truth depth (the paper's protocol; it flatters a method that overfits).
+- ``held_out``: frames that were not keyframes, rendered from their ground-truth poses brought into
+  the map frame by the Sim(3) that aligns the estimated keyframe trajectory to ground truth.
+
+Monocular scale: one global scale from that alignment converts rendered depth (map units) to
+metres; there is no per-image scale fit.  The evaluator reads ground truth only through the
+sequence; the mapper sees nothing of it.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+import torch
+
+from nerfslam.config.schema import EvalConfig
+from nerfslam.eval.metrics import ate_rmse, depth_l1_cm, psnr, ssim, trajectory_length
+from nerfslam.geometry.align import Sim3
+from nerfslam.geometry.camera import Intrinsics
+from nerfslam.mapping.base import Mapper
+
+if TYPE_CHECKING:
+    from nerfslam.data.sequence import Sequence
+
+log = logging.getLogger(__name__)
+
+PROTOCOLS = ("train_views", "held_out")
+
+
+def spread(items: list[int], count: int) -> list[int]:
+    """At most ``count`` of ``items``, evenly spread, first and last kept (``count <= 0``: all)."""
+    if count <= 0 or len(items) <= count:
+        return list(items)
+    picks = np.linspace(0, len(items) - 1, count).round().astype(int)
+    return [items[i] for i in sorted(set(picks.tolist()))]
+
+
+class Evaluator:
+    """Renders a mapper on the configured protocols and compares with the sequence's ground truth.
+
+    Args:
+        sequence: the run's sequence (ground truth is read from here only).
+        config: which protocols, resolution, stride and view counts.
+        device: where metrics are computed.
+    """
+
+    def __init__(self, sequence: Sequence, config: EvalConfig, device: torch.device | str = "cpu"):
+        unknown = set(config.protocols) - set(PROTOCOLS)
+        if unknown:
+            raise ValueError(f"eval.protocols: unknown protocol {sorted(unknown)[0]!r}; known: {', '.join(PROTOCOLS)}")
+        self.sequence = sequence
+        self.config = config
+        self.device = torch.device(device)
+        native = sequence.intrinsics
+        width, height = config.width or native.width, config.height or native.height
+        self.intrinsics: Intrinsics = native if (width, height) == (native.width, native.height) else native.scaled(width, height)
+        self._views: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def _ground_truth_view(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``rgb (H, W, 3)`` and ``depth (H, W)`` (metres, 0 invalid) of frame ``index`` at eval size."""
+        if index not in self._views:
+            frame = self.sequence[index]
+            size = (self.intrinsics.width, self.intrinsics.height)
+            rgb, depth = frame.rgb, frame.depth
+            if depth is None:
+                depth = np.zeros(rgb.shape[:2], np.float32)
+            if rgb.shape[1::-1] != size:
+                rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+                depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+            self._views[index] = (torch.from_numpy(rgb).to(self.device), torch.from_numpy(depth).to(self.device))
+        return self._views[index]
+
+    def alignment(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> tuple[Sim3, dict[str, float]]:
+        """Sim(3) from the map frame to ground truth, from the keyframe camera centres.
+
+        Falls back to the identity (and says so) when the keyframes are too few or collinear, which
+        is exact for trackers that report ground-truth poses.
+        """
+        gt = torch.from_numpy(self.sequence.ground_truth.poses[frame_ids.numpy()])
+        known = torch.isfinite(gt).all(dim=(1, 2))
+        est_c, gt_c = poses[known][:, :3, 3].double(), gt[known][:, :3, 3]
+        extra: dict[str, float] = {"trajectory_length_m": trajectory_length(gt_c) if len(gt_c) > 1 else 0.0}
+        try:
+            rmse, sim3 = ate_rmse(est_c, gt_c, align="sim3")
+        except ValueError as err:
+            log.warning("Sim(3) alignment not possible (%s); using the identity", err)
+            rmse, sim3 = ate_rmse(est_c, gt_c, align="none") if len(gt_c) else (float("nan"), Sim3.identity())
+        extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale)
+        return sim3, extra
+
+    def evaluate(self, mapper: Mapper, final: bool = True) -> dict:
+        """Metrics of ``mapper`` per protocol, plus ATE of its keyframes.
+
+        Returns ``{"train_views": {...}, "held_out": {...}, "ate_rmse_cm": f, "trajectory_length_m": f,
+        "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_coverage, frames`` and
+        ``per_frame`` lists.  ``final=False`` renders ``schedule_views`` views per protocol only.
+        """
+        frame_ids, poses = mapper.keyframe_poses()
+        if len(frame_ids) == 0:
+            raise RuntimeError("evaluation: the mapper holds no keyframe")
+        sim3, result = self.alignment(frame_ids, poses)
+        count = self.config.max_views if final else self.config.schedule_views
+        to_map = sim3.inverse()
+        views: dict[str, list[tuple[int, torch.Tensor]]] = {}
+        if "train_views" in self.config.protocols:
+            pose_of = dict(zip(frame_ids.tolist(), poses))
+            views["train_views"] = [(i, pose_of[i]) for i in spread(sorted(pose_of), count)]
+        if "held_out" in self.config.protocols:
+            keyframes = set(frame_ids.tolist())
+            gt_poses = self.sequence.ground_truth.poses
+            candidates = [
+                i for i in range(0, len(self.sequence), max(1, self.config.held_out_stride))
+                if i not in keyframes and np.isfinite(gt_poses[i]).all()
+            ]
+            views["held_out"] = [
+                (i, to_map.apply_poses(torch.from_numpy(gt_poses[i])[None])[0].float()) for i in spread(candidates, count)
+            ]
+        for protocol, pairs in views.items():
+            if pairs:
+                result[protocol] = self._score(mapper, pairs, sim3.scale)
+        return result
+
+    def _score(self, mapper: Mapper, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
+        per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_coverage": []}
+        for index, c2w in pairs:
+            rgb, depth = self._ground_truth_view(index)
+            render = mapper.render(c2w.float(), self.intrinsics)
+            pred_rgb = render.rgb.to(self.device).float().clamp(0, 1)
+            per_frame["psnr"].append(psnr(pred_rgb, rgb))
+            per_frame["ssim"].append(ssim(pred_rgb, rgb))
+            if (depth > 0).any():
+                l1, coverage = depth_l1_cm(render.depth.to(self.device) * scale, depth, return_coverage=True)
+                per_frame["depth_l1_cm"].append(l1)
+                per_frame["depth_coverage"].append(coverage)
+        summary = {key: float(np.mean(values)) if values else None for key, values in per_frame.items()}
+        return {**summary, "frames": [i for i, _ in pairs], "per_frame": per_frame}

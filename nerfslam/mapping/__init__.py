@@ -1,0 +1,1 @@
+"""Mappers: the hash-grid NeRF and the fusion baselines."""

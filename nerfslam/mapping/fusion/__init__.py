@@ -1,0 +1,1 @@
+"""Volumetric fusion baselines: TSDF-Fusion and sigma-Fusion."""

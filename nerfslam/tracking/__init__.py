@@ -1,0 +1,1 @@
+"""Trackers (oracle and dense BA), keyframing, covariances and the keyframe packet."""

@@ -1,0 +1,1 @@
+"""Point clouds, meshes and depth/uncertainty images."""

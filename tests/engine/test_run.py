@@ -1,0 +1,130 @@
+"""The run loop, run folders, sweeps that resume and failures that stay contained (toy components)."""
+
+import csv
+import json
+import textwrap
+
+import pytest
+
+import toy_components  # noqa: F401
+from nerfslam.config import load_experiment
+from nerfslam.engine.callbacks import Callback
+from nerfslam.engine.experiment import run_experiment
+from nerfslam.engine.run import run
+
+EXP = textwrap.dedent("""
+    name: toy_exp
+    dataset: {name: toy, frames: 12}
+    tracker: {name: toy, every: 3}
+    covariance: {name: toy}
+    mapper: {name: toy}
+    trainer: {max_steps: 20, eval_every_steps: 5, frames_per_step: 1, progress: false}
+    eval: {held_out_stride: 1}
+    log: {tensorboard: false}
+    sweep:
+      variants:
+        slow: {mapper.rate: 0.05}
+        fast: {mapper.rate: 0.5}
+""")
+
+
+@pytest.fixture
+def experiment(tmp_path):
+    path = tmp_path / "toy_exp.yaml"
+    path.write_text(EXP)
+    return path
+
+
+class Recorder(Callback):
+    def __init__(self):
+        self.calls = []
+
+    def on_run_start(self, state):
+        self.calls.append("start")
+
+    def on_keyframe(self, state, packet):
+        self.calls.append("keyframe")
+
+    def on_evaluate(self, state, metrics):
+        self.calls.append(("evaluate", state.step))
+
+    def on_run_end(self, state):
+        self.calls.append("end")
+
+
+def test_run_folder_contents_and_hooks(experiment, tmp_path):
+    spec = load_experiment(experiment).runs[1]
+    recorder = Recorder()
+    run_dir = run(spec, tmp_path / "out" / spec.run_id, extra_callbacks=[recorder])
+    assert {"config.yaml", "metrics.csv", "results.json", "log.txt", "trajectory.txt", "toy_map.pt"} <= {
+        p.name for p in run_dir.iterdir()}
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["variant"] == "fast" and results["config_hash"] == spec.config_hash
+    assert results["scene"] == "toy12" and results["keyframes"] == 4 and results["frames"] == 12
+    train, held = results["metrics"]["train_views"], results["metrics"]["held_out"]
+    assert train["frames"] == [0, 3, 6, 9] and len(train["per_frame"]["psnr"]) == 4
+    assert set(held["frames"]).isdisjoint(train["frames"]) and len(held["frames"]) == 8
+    assert train["depth_l1_cm"] == pytest.approx(0.0, abs=1e-4)
+    assert results["metrics"]["ate_rmse_cm"] == pytest.approx(0.0, abs=1e-4)
+    assert set(results["timing"]) == {"tracking_s", "mapping_s", "wall_s"} and results["peak_rss_mb"] > 0
+    # hooks: start, 4 keyframes, evaluations every 5 steps and at the end, end
+    assert recorder.calls[0] == "start" and recorder.calls[-1] == "end"
+    assert recorder.calls.count("keyframe") == 4
+    assert [c[1] for c in recorder.calls if isinstance(c, tuple)] == [5, 10, 15, 20, 20]
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    assert list(rows[0])[:4] == ["Iter", "Dt", "PSNR", "L1"] and len(rows) == 5
+    psnrs = [float(r["PSNR"]) for r in rows]
+    assert psnrs[-1] > psnrs[0]  # the toy mapper converges, so the curve must rise
+    assert all(float(a["Dt"]) <= float(b["Dt"]) for a, b in zip(rows, rows[1:]))
+
+
+def test_same_config_same_metrics(experiment, tmp_path):
+    spec = load_experiment(experiment).runs[0]
+    a = json.loads((run(spec, tmp_path / "a") / "results.json").read_text())
+    b = json.loads((run(spec, tmp_path / "b") / "results.json").read_text())
+    assert a["metrics"] == b["metrics"]
+
+
+def test_failed_run_writes_error_and_siblings_finish(experiment, tmp_path):
+    exp = load_experiment(experiment, ["dataset.fail_at=5"])
+    exp.runs[1] = load_experiment(experiment).runs[1]
+    outcomes = run_experiment(exp, tmp_path / "out", jobs=0, echo=lambda *_: None)
+    assert [o.ok for o in outcomes] == [False, True]
+    failed = tmp_path / "out" / "runs" / exp.runs[0].run_id
+    assert "frame 5 is broken on purpose" in (failed / "error.txt").read_text()
+    assert not (failed / "results.json").exists()
+    assert "broken on purpose" in outcomes[0].message
+
+
+def test_crash_of_a_run_process_is_contained(experiment, tmp_path):
+    exp = load_experiment(experiment)
+    exp.runs[0] = load_experiment(experiment, ["mapper.crash_step=3"]).runs[0]
+    outcomes = run_experiment(exp, tmp_path / "out", jobs=2, echo=lambda *_: None)
+    assert [o.ok for o in outcomes] == [False, True]
+    assert "exit code 3" in outcomes[0].message
+    assert (tmp_path / "out" / "runs" / exp.runs[1].run_id / "results.json").is_file()
+
+
+def test_rerun_skips_finished_and_force_reruns(experiment, tmp_path):
+    exp = load_experiment(experiment)
+    out = tmp_path / "out"
+    run_experiment(exp, out, jobs=0, echo=lambda *_: None)
+    results = out / "runs" / exp.runs[0].run_id / "results.json"
+    before = results.stat().st_mtime_ns
+    lines = []
+    run_experiment(exp, out, jobs=0, echo=lines.append)
+    assert results.stat().st_mtime_ns == before and sum("skip" in line for line in lines) == 2
+    # a changed config (new hash) is not skipped
+    changed = load_experiment(experiment, ["trainer.max_steps=10"])
+    run_experiment(changed, out, jobs=0, patterns=["slow"], echo=lambda *_: None)
+    assert results.stat().st_mtime_ns != before
+    before = results.stat().st_mtime_ns
+    run_experiment(changed, out, jobs=0, patterns=["slow"], force=True, echo=lambda *_: None)
+    assert results.stat().st_mtime_ns != before
+
+
+def test_time_budget_stops_mapping(experiment, tmp_path):
+    spec = load_experiment(experiment, ["trainer.max_steps=1000000", "trainer.max_time_s=0.2",
+                                        "trainer.eval_every_steps=0"]).runs[0]
+    results = json.loads((run(spec, tmp_path / "r") / "results.json").read_text())
+    assert 0.2 <= results["timing"]["mapping_s"] < 1.0 and results["steps"] < 1000000

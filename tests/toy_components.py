@@ -1,0 +1,167 @@
+"""Small components registered for the engine and config tests only (never shipped).
+
+A flat textured wall seen by a camera sliding sideways: ground truth is exact and cheap, and a
+mapper whose render improves with steps lets the tests see convergence in metrics.csv.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+import torch
+
+from nerfslam.config.registry import ComponentConfig, register
+from nerfslam.data.types import Frame
+from nerfslam.geometry.camera import Intrinsics
+from nerfslam.mapping.base import Render
+from nerfslam.tracking.packet import KeyframePacket
+
+WALL_Z = 2.0
+
+
+class ToyGroundTruth:
+    def __init__(self, poses: np.ndarray, depth: np.ndarray):
+        self.poses = poses
+        self._depth = depth
+        self.mesh_path = None
+
+    def depth(self, i: int) -> np.ndarray:
+        return self._depth
+
+    def bounds(self) -> np.ndarray:
+        return np.array([[-2.0, -2.0, 0.0], [2.0, 2.0, WALL_Z + 0.5]])
+
+
+@dataclasses.dataclass
+class ToyDatasetConfig(ComponentConfig):
+    frames: int = 12
+    """Number of frames."""
+    width: int = 16
+    """Image width."""
+    height: int = 12
+    """Image height."""
+    fail_at: int = -1
+    """Raise when this frame is read (-1: never), to test failure handling."""
+    sleep_s: float = 0.0
+    """Seconds to sleep per frame read, to make a run slow enough to be killed."""
+
+
+@register("dataset", "toy", ToyDatasetConfig)
+class ToySequence:
+    def __init__(self, config: ToyDatasetConfig, **_):
+        self.config = config
+        self.name = f"toy{config.frames}"
+        self.intrinsics = Intrinsics(20.0, 20.0, config.width / 2, config.height / 2, config.width, config.height)
+        poses = np.tile(np.eye(4), (config.frames, 1, 1))
+        poses[:, 0, 3] = np.linspace(0, 0.2, config.frames)
+        self.fps = 30.0
+        self.ground_truth = ToyGroundTruth(poses, np.full((config.height, config.width), WALL_Z, np.float32))
+        rng = np.random.default_rng(0)
+        self._rgb = rng.random((config.height, config.width, 3)).astype(np.float32)
+
+    def __len__(self) -> int:
+        return self.config.frames
+
+    def __getitem__(self, i: int) -> Frame:
+        if i == self.config.fail_at:
+            raise RuntimeError(f"toy dataset: frame {i} is broken on purpose")
+        time.sleep(self.config.sleep_s)
+        return Frame(i, i / self.fps, self._rgb, self.ground_truth.depth(i), self.ground_truth.poses[i], self.intrinsics)
+
+    def observations(self):
+        for i in range(len(self)):
+            yield self[i].observation()
+
+
+@dataclasses.dataclass
+class ToyTrackerConfig(ComponentConfig):
+    every: int = 3
+    """A keyframe every this many frames."""
+
+
+@register("tracker", "toy", ToyTrackerConfig)
+class ToyTracker:
+    map_frame_is_world = True
+
+    def __init__(self, config: ToyTrackerConfig, ground_truth=None, intrinsics=None, **_):
+        self.config, self.gt, self.intrinsics = config, ground_truth, intrinsics
+        self.ids: list[int] = []
+        self.images: list[np.ndarray] = []
+
+    def track(self, frame: Frame) -> KeyframePacket | None:
+        assert frame.depth is None and frame.c2w is None, "a tracker must not see ground truth"
+        if frame.index % self.config.every:
+            return None
+        self.ids.append(frame.index)
+        self.images.append(frame.rgb)
+        k = len(self.ids)
+        depth = torch.from_numpy(np.stack([self.gt.depth(i) for i in self.ids]))
+        return KeyframePacket(
+            frame_ids=torch.tensor(self.ids), poses=self.trajectory()[1],
+            pose_covariances=torch.eye(6).repeat(k, 1, 1) * 1e-6, images=torch.from_numpy(np.stack(self.images)),
+            depths=depth, depth_variances=torch.ones_like(depth), intrinsics=self.intrinsics, timestamp=frame.index,
+        )
+
+    def finish(self) -> None:
+        return None
+
+    def trajectory(self):
+        return torch.tensor(self.ids), torch.from_numpy(self.gt.poses[self.ids]).float()
+
+
+@dataclasses.dataclass
+class ToyMapperConfig(ComponentConfig):
+    rate: float = 0.2
+    """Fraction of the way the render moves toward the keyframes' mean image per step."""
+    crash_step: int = -1
+    """Kill the whole process with os._exit at this step (-1: never), to test crash isolation."""
+
+
+@register("mapper", "toy", ToyMapperConfig)
+class ToyMapper:
+    def __init__(self, config: ToyMapperConfig, seed: int = 0, **_):
+        self.config = config
+        self.generator = torch.Generator().manual_seed(seed)
+        self.estimate: torch.Tensor | None = None
+        self.packet: KeyframePacket | None = None
+        self.steps = 0
+
+    def add_packet(self, packet: KeyframePacket) -> None:
+        self.packet = packet
+        if self.estimate is None:
+            self.estimate = torch.rand(packet.images.shape[1:], generator=self.generator)
+
+    def step(self) -> dict[str, float]:
+        self.steps += 1
+        if self.steps == self.config.crash_step:
+            os._exit(3)
+        target = self.packet.images.mean(0)
+        self.estimate += self.config.rate * (target - self.estimate)
+        return {"loss": float((target - self.estimate).abs().mean())}
+
+    def render(self, c2w: torch.Tensor, intrinsics: Intrinsics) -> Render:
+        depth = torch.full((intrinsics.height, intrinsics.width), WALL_Z)
+        rgb = self.estimate
+        if rgb.shape[:2] != (intrinsics.height, intrinsics.width):
+            rgb = torch.nn.functional.interpolate(rgb.permute(2, 0, 1)[None], (intrinsics.height, intrinsics.width))[0].permute(1, 2, 0)
+        return Render(rgb=rgb, depth=depth)
+
+    def keyframe_poses(self):
+        return self.packet.frame_ids, self.packet.poses
+
+    def save(self, run_dir) -> None:
+        torch.save(self.estimate, run_dir / "toy_map.pt")
+
+
+@dataclasses.dataclass
+class ToyCovarianceConfig(ComponentConfig):
+    pass
+
+
+@register("covariance", "toy", ToyCovarianceConfig)
+class ToyCovariance:
+    def __init__(self, config: ToyCovarianceConfig, **_):
+        self.config = config
