@@ -58,6 +58,7 @@ class ToySequence:
         poses = np.tile(np.eye(4), (config.frames, 1, 1))
         poses[:, 0, 3] = np.linspace(0, 0.2, config.frames)
         self.fps = 30.0
+        self.timestamps = np.arange(config.frames) / self.fps
         self.ground_truth = ToyGroundTruth(poses, np.full((config.height, config.width), WALL_Z, np.float32))
         rng = np.random.default_rng(0)
         self._rgb = rng.random((config.height, config.width, 3)).astype(np.float32)
@@ -69,7 +70,7 @@ class ToySequence:
         if i == self.config.fail_at:
             raise RuntimeError(f"toy dataset: frame {i} is broken on purpose")
         time.sleep(self.config.sleep_s)
-        return Frame(i, i / self.fps, self._rgb, self.ground_truth.depth(i), self.ground_truth.poses[i], self.intrinsics)
+        return Frame(i, float(self.timestamps[i]), self._rgb, self.ground_truth.depth(i), self.ground_truth.poses[i], self.intrinsics)
 
     def observations(self):
         for i in range(len(self)):

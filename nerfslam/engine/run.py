@@ -145,7 +145,7 @@ def _write_trajectory(path: Path, sequence: Any, frame_ids: torch.Tensor, poses:
     """The keyframe trajectory in TUM format (evo reads it), timestamps from the sequence."""
     from nerfslam.data.formats.tum import write_tum_trajectory
 
-    stamps = np.array([sequence[int(i)].timestamp for i in frame_ids])
+    stamps = np.asarray(sequence.timestamps)[frame_ids.numpy()]
     write_tum_trajectory(path, stamps, poses.double().numpy())
 
 

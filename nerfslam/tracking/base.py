@@ -14,7 +14,7 @@ class Tracker(Protocol):
     """Consumes frames in order; emits a :class:`KeyframePacket` on every new keyframe.
 
     Built by ``registry.build("tracker", config, intrinsics=..., ground_truth=..., covariance=...,
-    seed=..., device=...)``; ``ground_truth`` (a :class:`nerfslam.data.types.GroundTruth`) is for
+    seed=..., device=...)``; ``ground_truth`` (a :class:`nerfslam.data.sequence.GroundTruth`) is for
     oracle trackers only: a real tracker must not read it.
     """
 

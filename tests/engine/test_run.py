@@ -113,7 +113,7 @@ def test_rerun_skips_finished_and_force_reruns(experiment, tmp_path):
     before = results.stat().st_mtime_ns
     lines = []
     run_experiment(exp, out, jobs=0, echo=lines.append)
-    assert results.stat().st_mtime_ns == before and sum("skip" in line for line in lines) == 2
+    assert results.stat().st_mtime_ns == before and sum(line.startswith("skip ") for line in lines) == 2
     # a changed config (new hash) is not skipped
     changed = load_experiment(experiment, ["trainer.max_steps=10"])
     run_experiment(changed, out, jobs=0, patterns=["slow"], echo=lambda *_: None)

@@ -1,0 +1,10 @@
+# Replica layout of iMAP / NICE-SLAM (nerfslam.data.formats.replica.ReplicaConfig):
+# results/frame%06d.jpg|png, results/depth%06d.png, traj.txt, cam_params.json (scene folder or parent).
+name: replica
+path: ""                # the scene folder, e.g. data/Replica/room0 (set dataset.path=...)
+fps: 30.0
+start: 0
+stop: -1
+stride: 1
+width: 0                # 0 = native (1200x680 for Replica); intrinsics scale with the resize
+height: 0

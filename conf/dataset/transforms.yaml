@@ -1,0 +1,10 @@
+# transforms.json of NeRF / instant-ngp / Cube-Diorama (nerfslam.data.formats.transforms.TransformsConfig);
+# OpenGL poses converted to OpenCV; depth_path frames scaled by integer_depth_scale.
+name: transforms
+path: ""                # the transforms.json or its folder
+fps: 30.0
+start: 0
+stop: -1
+stride: 1
+width: 0
+height: 0

@@ -1,0 +1,13 @@
+# TUM RGB-D sequence folder (nerfslam.data.formats.tum.TUMConfig): rgb.txt, depth.txt,
+# groundtruth.txt (+ associations.txt when present); depth / 5000.
+name: tum
+path: ""                # e.g. data/rgbd_dataset_freiburg3_teddy
+camera: auto            # auto (from the folder name), fr1, fr2, fr3, ros
+associate_tolerance: 0.02
+pose_tolerance: 0.02
+missing_pose: skip      # skip (with a warning) or error
+start: 0
+stop: -1
+stride: 1
+width: 0
+height: 0

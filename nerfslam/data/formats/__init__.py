@@ -1,0 +1,2 @@
+"""Readers and writers of the dataset formats researchers already have: Replica, TUM RGB-D and
+transforms.json."""

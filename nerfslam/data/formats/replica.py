@@ -1,0 +1,148 @@
+"""The Replica layout of iMAP and NICE-SLAM: reader (``dataset.name: replica``) and writer.
+
+A scene folder holds ``results/frame%06d.jpg`` (or ``.png``), ``results/depth%06d.png`` (uint16,
+metres x ``scale``), ``traj.txt`` (one row-major 4x4 camera-to-world per line, OpenCV axes), and
+optionally ``cam_params.json`` (``{"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}``), looked
+up in the scene folder, then its parent; Replica's own camera when absent.  The ground-truth mesh is
+``mesh.ply`` in the scene folder or ``<scene>_mesh.ply`` beside it (NICE-SLAM's naming).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from nerfslam.config.registry import register
+from nerfslam.data.checks import check_rigid
+from nerfslam.data.errors import DataError
+from nerfslam.data.images import write_depth, write_rgb
+from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
+from nerfslam.data.types import Frame
+from nerfslam.geometry.camera import Intrinsics
+
+REPLICA_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
+"""The camera of iMAP's Replica renders, used when no ``cam_params.json`` is found."""
+_FRAME = re.compile(r"frame(\d+)\.(jpg|png)$")
+
+
+@dataclasses.dataclass
+class ReplicaConfig(DatasetConfig):
+    """A scene folder in the Replica layout."""
+
+    fps: float = 30.0
+    """Frame rate the renders stand for (the layout has no timestamps): timestamp = index / fps."""
+
+
+@register("dataset", "replica", ReplicaConfig)
+class ReplicaDataset(Sequence):
+    """A Replica-layout scene folder as a :class:`Sequence`."""
+
+    def __init__(self, config: ReplicaConfig, **_: object) -> None:
+        root = Path(config.path).expanduser()
+        if not config.path or not root.is_dir():
+            raise DataError(f"{root}: dataset folder not found (dataset.path)")
+        intrinsics, scale = read_cam_params(root)
+        rgb, depth = _list_frames(root)
+        poses = read_replica_trajectory(root / "traj.txt")
+        if len(poses) != len(rgb):
+            raise DataError(f"{root / 'traj.txt'}: {len(poses)} poses for {len(rgb)} frames in {root / 'results'}")
+        mesh = next((p for p in (root / "mesh.ply", root.parent / f"{root.name}_mesh.ply") if p.is_file()), None)
+        files = FrameFiles(rgb, depth, np.arange(len(rgb)) / config.fps, poses, scale)
+        super().__init__(config, name=root.name, source=root, files=files, intrinsics=intrinsics,
+                         fps=config.fps, mesh_path=mesh)
+
+
+def read_cam_params(root: Path) -> tuple[Intrinsics, float]:
+    """Intrinsics and depth scale from ``cam_params.json`` in ``root`` or its parent (Replica's
+    defaults where neither has one)."""
+    for path in (root / "cam_params.json", root.parent / "cam_params.json"):
+        if path.is_file():
+            break
+    else:
+        camera = REPLICA_CAMERA
+        return Intrinsics(camera["fx"], camera["fy"], camera["cx"], camera["cy"], camera["w"], camera["h"]), camera["scale"]
+    try:
+        camera = json.loads(path.read_text())["camera"]
+        values = {key: float(camera[key]) for key in ("w", "h", "fx", "fy", "cx", "cy")}
+        scale = float(camera.get("scale", REPLICA_CAMERA["scale"]))
+        intrinsics = Intrinsics(values["fx"], values["fy"], values["cx"], values["cy"], int(values["w"]), int(values["h"]))
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path}: not valid JSON ({err})") from err
+    except KeyError as err:
+        raise DataError(f"{path}: missing key camera.{err.args[0]}") from err
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path}: bad camera parameters ({err})") from err
+    if not scale > 0:
+        raise DataError(f"{path}: camera.scale must be positive, got {scale}")
+    return intrinsics, scale
+
+
+def _list_frames(root: Path) -> tuple[list[Path], list[Path]]:
+    results = root / "results"
+    if not results.is_dir():
+        raise DataError(f"{results}: folder not found (Replica layout: results/frame%06d.jpg, depth%06d.png)")
+    found = sorted((int(m.group(1)), p) for p in results.iterdir() if (m := _FRAME.match(p.name)))
+    if not found:
+        raise DataError(f"{results}: no frames (expected frame%06d.jpg or frame%06d.png)")
+    numbers = [n for n, _ in found]
+    if numbers != list(range(len(found))):
+        missing = sorted(set(range(max(numbers) + 1)) - set(numbers))
+        what = f"frame {missing[0]} is missing" if missing else "a frame number appears twice (.jpg and .png?)"
+        raise DataError(f"{results}: frames must be numbered 0..{len(found) - 1}: {what}")
+    depth = [results / f"depth{n:06d}.png" for n in numbers]
+    for n, path in enumerate(depth):
+        if not path.is_file():
+            raise DataError(f"{path}: frame {n}: depth file not found")
+    return [p for _, p in found], depth
+
+
+def read_replica_trajectory(path: Path) -> np.ndarray:
+    """Camera-to-world poses ``(N, 4, 4)`` from a ``traj.txt`` (16 numbers per line, row-major)."""
+    if not path.is_file():
+        raise DataError(f"{path}: trajectory file not found")
+    poses = []
+    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values = np.array([float(v) for v in line.split()])
+        except ValueError as err:
+            raise DataError(f"{path}: line {line_no} (frame {len(poses)}): not numbers ({err})") from err
+        if values.size != 16:
+            raise DataError(f"{path}: line {line_no} (frame {len(poses)}): {values.size} values, expected 16")
+        pose = values.reshape(4, 4)
+        check_rigid(pose, path, f"line {line_no} (frame {len(poses)})")
+        poses.append(pose)
+    if not poses:
+        raise DataError(f"{path}: no poses")
+    return np.stack(poses)
+
+
+def write_replica(
+    folder: Path, frames: Iterable[Frame], intrinsics: Intrinsics, *, depth_scale: float = REPLICA_CAMERA["scale"]
+) -> int:
+    """Write ``frames`` (each with depth and pose) into ``folder`` in the Replica layout, with
+    ``cam_params.json``; returns the number of frames.  Wrap in
+    :func:`nerfslam.data.atomic.atomic_directory` for an all-or-nothing write."""
+    folder = Path(folder)
+    (folder / "results").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for n, frame in enumerate(frames):
+        if frame.depth is None or frame.c2w is None:
+            raise ValueError(f"frame {n}: the Replica layout needs depth and a pose for every frame")
+        if frame.rgb.shape[:2] != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"frame {n}: rgb is {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, intrinsics "
+                             f"are for {intrinsics.width}x{intrinsics.height}")
+        write_rgb(folder / "results" / f"frame{n:06d}.png", frame.rgb)
+        write_depth(folder / "results" / f"depth{n:06d}.png", frame.depth, depth_scale)
+        rows.append(" ".join(repr(float(v)) for v in np.asarray(frame.c2w, dtype=np.float64).reshape(-1)))
+    (folder / "traj.txt").write_text("".join(row + "\n" for row in rows))
+    camera = {"w": intrinsics.width, "h": intrinsics.height, "fx": intrinsics.fx, "fy": intrinsics.fy,
+              "cx": intrinsics.cx, "cy": intrinsics.cy, "scale": depth_scale}
+    (folder / "cam_params.json").write_text(json.dumps({"camera": camera}, indent=2) + "\n")
+    return len(rows)

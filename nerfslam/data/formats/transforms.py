@@ -1,0 +1,154 @@
+"""transforms.json (NeRF, instant-ngp, Cube-Diorama): reader (``dataset.name: transforms``) and writer.
+
+The file holds the camera (``fl_x``, ``fl_y``, ``cx``, ``cy``, ``w``, ``h``, or ``camera_angle_x`` /
+``camera_angle_y``) and ``frames``, each with a ``file_path`` (relative to the file; ``.png`` added
+when it has no suffix, as in the NeRF synthetic scenes), a ``transform_matrix`` (camera-to-world in
+OpenGL axes: x right, y up, z backward; converted here to OpenCV axes) and an optional
+``depth_path`` (16-bit PNG of metres / ``integer_depth_scale``, or a ``.npy`` of metres).
+instant-ngp's ``scale`` and ``offset`` only fit its unit cube and are ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from nerfslam.config.registry import register
+from nerfslam.data.checks import check_rigid
+from nerfslam.data.errors import DataError
+from nerfslam.data.images import write_depth, write_rgb
+from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
+from nerfslam.data.types import Frame
+from nerfslam.geometry.camera import Intrinsics
+
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+"""Right-multiplying a camera-to-world pose flips its camera y and z axes (an involution)."""
+_CAMERA_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y")
+
+
+@dataclasses.dataclass
+class TransformsConfig(DatasetConfig):
+    """A transforms.json file, or the folder holding one."""
+
+    fps: float = 30.0
+    """Frame rate the frames stand for (the format has no timestamps): timestamp = index / fps."""
+    depth_scale: float = 0.0
+    """Metres per depth PNG unit when the file has no ``integer_depth_scale`` (0 = millimetres)."""
+
+
+@register("dataset", "transforms", TransformsConfig)
+class TransformsDataset(Sequence):
+    """A transforms.json as a :class:`Sequence`, frames in file order."""
+
+    def __init__(self, config: TransformsConfig, **_: object) -> None:
+        path = Path(config.path).expanduser()
+        if path.is_dir():
+            path = path / "transforms.json"
+        if not config.path or not path.is_file():
+            raise DataError(f"{path}: transforms.json not found (dataset.path)")
+        try:
+            meta = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise DataError(f"{path}: not valid JSON ({err})") from err
+        frames = meta.get("frames")
+        if not isinstance(frames, list) or not frames:
+            raise DataError(f"{path}: no frames (the 'frames' list is missing or empty)")
+        if not all(isinstance(entry, dict) for entry in frames):
+            raise DataError(f"{path}: 'frames' must be a list of objects")
+        # The camera is the file's, or (nerfstudio style) the first frame's; all frames must share it.
+        camera = {**{k: frames[0][k] for k in _CAMERA_KEYS if k in frames[0]},
+                  **{k: meta[k] for k in _CAMERA_KEYS if k in meta}}
+        rgb, depth, poses = [], [], []
+        for n, entry in enumerate(frames):
+            if "file_path" not in entry or "transform_matrix" not in entry:
+                raise DataError(f"{path}: frame {n}: needs 'file_path' and 'transform_matrix'")
+            for key in _CAMERA_KEYS:
+                if key in entry and entry[key] != camera[key]:
+                    raise DataError(f"{path}: frame {n}: its own {key} differs from the camera's; one camera "
+                                    f"for all frames is supported")
+            rgb.append(_image_path(path.parent, entry["file_path"]))
+            depth.append(path.parent / entry["depth_path"] if "depth_path" in entry else None)
+            try:
+                pose = np.array(entry["transform_matrix"], dtype=np.float64)
+            except (TypeError, ValueError) as err:
+                raise DataError(f"{path}: frame {n}: transform_matrix is not a 4x4 matrix of numbers") from err
+            if pose.shape == (3, 4):
+                pose = np.vstack([pose, [0.0, 0.0, 0.0, 1.0]])
+            check_rigid(pose, path, f"frame {n}")
+            poses.append(pose @ OPENGL_TO_OPENCV)
+        intrinsics = _intrinsics(camera, path, rgb[0])
+        if "integer_depth_scale" in meta:
+            metres_per_unit = float(meta["integer_depth_scale"])
+        else:
+            metres_per_unit = config.depth_scale or 0.001
+        if not metres_per_unit > 0:
+            raise DataError(f"{path}: integer_depth_scale must be positive, got {metres_per_unit}")
+        files = FrameFiles(rgb, depth if any(d is not None for d in depth) else None,
+                           np.arange(len(rgb)) / config.fps, np.stack(poses), 1.0 / metres_per_unit)
+        name = path.parent.name if path.name == "transforms.json" else path.stem
+        super().__init__(config, name=name, source=path, files=files, intrinsics=intrinsics, fps=config.fps)
+
+
+def _image_path(folder: Path, file_path: str) -> Path:
+    path = folder / file_path
+    return path if path.suffix else path.with_suffix(".png")
+
+
+def _intrinsics(meta: dict, path: Path, first_image: Path) -> Intrinsics:
+    """Intrinsics from the camera keys; size from ``w``/``h`` or else the first image."""
+    if "w" in meta and "h" in meta:
+        width, height = int(meta["w"]), int(meta["h"])
+    else:
+        if not first_image.is_file():
+            raise DataError(f"{first_image}: frame 0: file not found (needed for the image size: no w, h in {path})")
+        with Image.open(first_image) as image:
+            width, height = image.size
+    try:
+        if "fl_x" in meta:
+            fx = float(meta["fl_x"])
+        elif "camera_angle_x" in meta:
+            fx = 0.5 * width / math.tan(0.5 * float(meta["camera_angle_x"]))
+        else:
+            raise DataError(f"{path}: no focal length (fl_x or camera_angle_x)")
+        if "fl_y" in meta:
+            fy = float(meta["fl_y"])
+        elif "camera_angle_y" in meta:
+            fy = 0.5 * height / math.tan(0.5 * float(meta["camera_angle_y"]))
+        else:
+            fy = fx
+        cx, cy = float(meta.get("cx", width / 2)), float(meta.get("cy", height / 2))
+        return Intrinsics(fx, fy, cx, cy, width, height)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path}: bad camera parameters ({err})") from err
+
+
+def write_transforms(folder: Path, frames: Iterable[Frame], intrinsics: Intrinsics, *,
+                     integer_depth_scale: float = 1.0 / 6553.5) -> int:
+    """Write ``frames`` into ``folder`` as ``transforms.json`` with ``images/`` and ``depths/`` (when the
+    frames have depth; 16-bit PNGs of metres / ``integer_depth_scale``).  Poses must be known; they
+    are stored in OpenGL axes.  Returns the frame count."""
+    folder = Path(folder)
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    entries = []
+    for n, frame in enumerate(frames):
+        if frame.c2w is None:
+            raise ValueError(f"frame {n}: transforms.json needs a pose for every frame")
+        entry = {"file_path": f"images/frame_{n:05d}.png",
+                 "transform_matrix": (np.asarray(frame.c2w) @ OPENGL_TO_OPENCV).tolist()}
+        write_rgb(folder / entry["file_path"], frame.rgb)
+        if frame.depth is not None:
+            (folder / "depths").mkdir(exist_ok=True)
+            entry["depth_path"] = f"depths/frame_{n:05d}.png"
+            write_depth(folder / entry["depth_path"], frame.depth, 1.0 / integer_depth_scale)
+        entries.append(entry)
+    meta = {"fl_x": intrinsics.fx, "fl_y": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
+            "w": intrinsics.width, "h": intrinsics.height, "integer_depth_scale": integer_depth_scale,
+            "frames": entries}
+    (folder / "transforms.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return len(entries)

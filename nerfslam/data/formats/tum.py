@@ -1,0 +1,262 @@
+"""TUM RGB-D: reader (``dataset.name: tum``), and writers for sequences and trajectory files.
+
+A sequence folder holds ``rgb.txt`` and ``depth.txt`` (``timestamp path`` lines), ``groundtruth.txt``
+(``timestamp tx ty tz qx qy qz qw``, camera-to-world, OpenCV axes) and the images they list; depth
+PNGs hold metres x 5000, 0 = invalid.  RGB and depth are paired by ``associations.txt``
+(``rgb_ts rgb_path depth_ts depth_path``, as TUM's associate.py writes it) when present, else by
+nearest timestamp within ``associate_tolerance``.  Poses are interpolated (slerp) between the
+ground-truth samples around each RGB timestamp.  Lens distortion is ignored (fr1 and fr2 are
+distorted, fr3 images are undistorted).
+
+Trajectory files written by :func:`write_tum_trajectory` are what evo's ``file_interface`` reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import re
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from nerfslam.config.errors import ConfigError
+from nerfslam.config.registry import register
+from nerfslam.data.checks import check_increasing, check_rigid
+from nerfslam.data.errors import DataError
+from nerfslam.data.images import write_depth, write_rgb
+from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
+from nerfslam.data.types import Frame
+from nerfslam.geometry.camera import Intrinsics
+
+log = logging.getLogger(__name__)
+
+TUM_CAMERAS = {
+    "fr1": (517.3, 516.5, 318.6, 255.3),
+    "fr2": (520.9, 521.0, 325.1, 249.7),
+    "fr3": (535.4, 539.2, 320.1, 247.6),
+    "ros": (525.0, 525.0, 319.5, 239.5),
+}
+"""fx, fy, cx, cy of the TUM cameras (640x480), and the ROS default calibration."""
+TUM_DEPTH_SCALE = 5000.0
+"""Depth PNG units per metre."""
+QUATERNION_TOLERANCE = 1e-3
+"""How far from unit length a stored quaternion may be (files round to 4 decimals)."""
+
+
+@dataclasses.dataclass
+class TUMConfig(DatasetConfig):
+    """A TUM RGB-D sequence folder."""
+
+    camera: Literal["auto", "fr1", "fr2", "fr3", "ros"] = "auto"
+    """Intrinsics preset; ``auto`` reads fr1/fr2/fr3 from the folder name (freiburg1, fr1, ...)."""
+    fx: float = 0.0
+    """Explicit intrinsics (pixels) replacing the preset; give all of fx, fy, cx, cy (0 = preset)."""
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    image_width: int = 640
+    """Width of the files (with explicit intrinsics)."""
+    image_height: int = 480
+    """Height of the files (with explicit intrinsics)."""
+    associate_tolerance: float = 0.02
+    """Largest rgb-to-depth time difference (s) when pairing without associations.txt."""
+    pose_tolerance: float = 0.02
+    """Largest time (s) from an RGB frame to the ground-truth samples its pose comes from."""
+    missing_pose: Literal["skip", "error"] = "skip"
+    """Frames without ground truth within pose_tolerance: leave them out (with a warning saying
+    how many) or raise an error naming the first."""
+    fps: float = 30.0
+    """Nominal frame rate."""
+
+
+@register("dataset", "tum", TUMConfig)
+class TUMDataset(Sequence):
+    """A TUM RGB-D sequence folder as a :class:`Sequence`."""
+
+    def __init__(self, config: TUMConfig, **_: object) -> None:
+        root = Path(config.path).expanduser()
+        if not config.path or not root.is_dir():
+            raise DataError(f"{root}: dataset folder not found (dataset.path)")
+        intrinsics = tum_intrinsics(config, root)
+        rgb_ts, rgb, depth = _associate(root, config.associate_tolerance)
+        gt_ts, gt_poses = read_tum_trajectory(root / "groundtruth.txt")
+        poses = interpolate_poses(gt_ts, gt_poses, rgb_ts, config.pose_tolerance)
+        missing = np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))
+        if missing.size:
+            if config.missing_pose == "error":
+                k = int(missing[0])
+                raise DataError(
+                    f"{root / 'groundtruth.txt'}: frame {k} ({rgb[k].name}, t={rgb_ts[k]:.6f}) has no ground-truth "
+                    f"pose within {config.pose_tolerance} s ({missing.size} such frames)"
+                )
+            log.warning("%s: skipping %d of %d frames with no ground-truth pose within %g s", root, missing.size,
+                        len(rgb), config.pose_tolerance)
+            keep = np.setdiff1d(np.arange(len(rgb)), missing)
+            rgb, depth, rgb_ts, poses = [rgb[k] for k in keep], [depth[k] for k in keep], rgb_ts[keep], poses[keep]
+        files = FrameFiles(rgb, depth, rgb_ts, poses, TUM_DEPTH_SCALE)
+        name = root.name.removeprefix("rgbd_dataset_")
+        super().__init__(config, name=name, source=root, files=files, intrinsics=intrinsics, fps=config.fps)
+
+
+def tum_intrinsics(config: TUMConfig, root: Path) -> Intrinsics:
+    """Explicit intrinsics when given, else the preset (``auto``: from the folder name)."""
+    explicit = (config.fx, config.fy, config.cx, config.cy)
+    if any(explicit):
+        if not all(explicit):
+            raise ConfigError("dataset.fx, fy, cx, cy: give all four explicit intrinsics, or none")
+        return Intrinsics(*explicit, config.image_width, config.image_height)
+    camera = config.camera
+    if camera == "auto":
+        match = re.search(r"(?:freiburg|fr)([123])", root.name.lower())
+        if match is None:
+            raise ConfigError(
+                f"dataset.camera: cannot tell the TUM camera from the folder name {root.name!r}; set "
+                f"dataset.camera to fr1, fr2, fr3 or ros, or give dataset.fx, fy, cx, cy"
+            )
+        camera = f"fr{match.group(1)}"
+    return Intrinsics(*TUM_CAMERAS[camera], 640, 480)
+
+
+def _read_list(path: Path, columns: int) -> tuple[np.ndarray, list[list[str]]]:
+    """Timestamps ``(N,)`` (first column) and the rows of a TUM list file, comments skipped; rows must
+    have ``columns`` fields and strictly increasing timestamps."""
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    stamps, rows = [], []
+    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.replace(",", " ").split()
+        if not fields or fields[0].startswith("#"):
+            continue
+        if len(fields) != columns:
+            raise DataError(f"{path}: line {line_no}: {len(fields)} fields, expected {columns}")
+        try:
+            stamps.append(float(fields[0]))
+        except ValueError as err:
+            raise DataError(f"{path}: line {line_no}: bad timestamp {fields[0]!r}") from err
+        rows.append(fields)
+    if not rows:
+        raise DataError(f"{path}: no frames")
+    stamps = np.array(stamps)
+    check_increasing(stamps, path, what="entry")
+    return stamps, rows
+
+
+def _associate(root: Path, tolerance: float) -> tuple[np.ndarray, list[Path], list[Path]]:
+    """Paired RGB timestamps ``(N,)``, RGB paths and depth paths."""
+    associations = root / "associations.txt"
+    if associations.is_file():
+        stamps, rows = _read_list(associations, 4)
+        return stamps, [root / r[1] for r in rows], [root / r[3] for r in rows]
+    rgb_ts, rgb_rows = _read_list(root / "rgb.txt", 2)
+    depth_ts, depth_rows = _read_list(root / "depth.txt", 2)
+    # Greedy one-to-one pairing by increasing time difference, as TUM's associate.py does.
+    nearest = np.clip(np.searchsorted(depth_ts, rgb_ts), 1, len(depth_ts) - 1)
+    candidates = []
+    for i, j in enumerate(nearest):
+        for k in {j - 1, j} if len(depth_ts) > 1 else {0}:
+            gap = abs(rgb_ts[i] - depth_ts[k])
+            if gap < tolerance:
+                candidates.append((gap, i, k))
+    pairs, used_rgb, used_depth = {}, set(), set()
+    for _, i, k in sorted(candidates):
+        if i not in used_rgb and k not in used_depth:
+            pairs[i] = k
+            used_rgb.add(i)
+            used_depth.add(k)
+    if not pairs:
+        raise DataError(f"{root / 'rgb.txt'}: no frame has a depth image within {tolerance} s in depth.txt")
+    if len(pairs) < len(rgb_ts):
+        log.warning("%s: skipping %d of %d rgb frames with no depth image within %g s", root,
+                    len(rgb_ts) - len(pairs), len(rgb_ts), tolerance)
+    order = sorted(pairs)
+    return rgb_ts[order], [root / rgb_rows[i][1] for i in order], [root / depth_rows[pairs[i]][1] for i in order]
+
+
+def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray, tolerance: float) -> np.ndarray:
+    """Poses ``(M, 4, 4)`` at times ``query (M,)`` from samples ``poses (N, 4, 4)`` at ``stamps (N,)``:
+    slerp and linear between the two samples around a query when they are at most ``2 * tolerance``
+    apart, else the nearest sample if within ``tolerance``, else NaN."""
+    out = np.full((len(query), 4, 4), np.nan)
+    after = np.searchsorted(stamps, query)
+    for m, (t, j) in enumerate(zip(query, after)):
+        if 0 < j < len(stamps) and stamps[j] - stamps[j - 1] <= 2 * tolerance:
+            a, b = j - 1, j
+            w = (t - stamps[a]) / (stamps[b] - stamps[a])
+            rotation = Slerp([0.0, 1.0], Rotation.from_matrix(poses[[a, b], :3, :3]))([w]).as_matrix()[0]
+            out[m] = np.eye(4)
+            out[m, :3, :3] = rotation
+            out[m, :3, 3] = (1 - w) * poses[a, :3, 3] + w * poses[b, :3, 3]
+            continue
+        near = [k for k in (j - 1, j) if 0 <= k < len(stamps)]
+        k = min(near, key=lambda k: abs(stamps[k] - t))
+        if abs(stamps[k] - t) <= tolerance:
+            out[m] = poses[k]
+    return out
+
+
+def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps ``(N,)`` and camera-to-world poses ``(N, 4, 4)`` of a TUM trajectory file."""
+    stamps, rows = _read_list(Path(path), 8)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for n, row in enumerate(rows):
+        where = f"entry {n} (t={row[0]})"
+        try:
+            values = np.array([float(v) for v in row[1:]])
+        except ValueError as err:
+            raise DataError(f"{path}: {where}: not numbers ({err})") from err
+        norm = np.linalg.norm(values[3:])
+        if not np.isfinite(values).all() or abs(norm - 1) > QUATERNION_TOLERANCE:
+            raise DataError(f"{path}: {where}: pose is not a rigid transform (quaternion norm {norm:.6g})")
+        poses[n, :3, :3] = Rotation.from_quat(values[3:]).as_matrix()
+        poses[n, :3, 3] = values[:3]
+    return stamps, poses
+
+
+def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) -> None:
+    """Write ``c2w (N, 4, 4)`` camera-to-world poses at ``timestamps (N,)`` seconds as a TUM trajectory
+    file (``timestamp tx ty tz qx qy qz qw``), atomically; evo reads it with ``file_interface``."""
+    path = Path(path)
+    timestamps, c2w = np.asarray(timestamps, dtype=np.float64), np.asarray(c2w, dtype=np.float64)
+    if c2w.shape != (len(timestamps), 4, 4):
+        raise ValueError(f"{path}: poses have shape {c2w.shape}, expected ({len(timestamps)}, 4, 4)")
+    check_increasing(timestamps, path, what="pose")
+    for n, pose in enumerate(c2w):
+        check_rigid(pose, path, f"pose {n}")
+    quats = Rotation.from_matrix(c2w[:, :3, :3]).as_quat()
+    quats[quats[:, 3] < 0] *= -1  # one sign for each rotation, so equal poses give equal files
+    lines = ["# timestamp tx ty tz qx qy qz qw\n"]
+    lines += [f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*p[:3, 3], *q)) + "\n" for t, p, q in zip(timestamps, c2w, quats)]
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text("".join(lines))
+    os.replace(tmp, path)
+
+
+def write_tum(folder: Path, frames: Iterable[Frame], *, depth_scale: float = TUM_DEPTH_SCALE) -> int:
+    """Write ``frames`` (each with depth and pose) into ``folder`` as a TUM RGB-D sequence: ``rgb/``,
+    ``depth/``, ``rgb.txt``, ``depth.txt``, ``associations.txt``, ``groundtruth.txt``.  Intrinsics are
+    not part of the format (pass them to the reader as fx, fy, cx, cy).  Returns the frame count."""
+    folder = Path(folder)
+    (folder / "rgb").mkdir(parents=True, exist_ok=True)
+    (folder / "depth").mkdir(exist_ok=True)
+    stamps, poses, names = [], [], []
+    for n, frame in enumerate(frames):
+        if frame.depth is None or frame.c2w is None:
+            raise ValueError(f"frame {n}: the TUM writer needs depth and a pose for every frame")
+        name = f"{frame.timestamp:.6f}.png"
+        write_rgb(folder / "rgb" / name, frame.rgb)
+        write_depth(folder / "depth" / name, frame.depth, depth_scale)
+        stamps.append(frame.timestamp)
+        poses.append(frame.c2w)
+        names.append(name)
+    for kind in ("rgb", "depth"):
+        (folder / f"{kind}.txt").write_text(f"# {kind}\n# timestamp filename\n" + "".join(
+            f"{t:.6f} {kind}/{name}\n" for t, name in zip(stamps, names)))
+    (folder / "associations.txt").write_text("".join(
+        f"{t:.6f} rgb/{name} {t:.6f} depth/{name}\n" for t, name in zip(stamps, names)))
+    write_tum_trajectory(folder / "groundtruth.txt", np.array(stamps), np.stack(poses))
+    return len(stamps)

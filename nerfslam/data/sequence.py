@@ -1,0 +1,266 @@
+"""A sequence of frames read lazily from a dataset's files, with its ground truth kept apart.
+
+Every dataset format parses its index (``traj.txt``, ``rgb.txt``, ``transforms.json``...) into
+:class:`FrameFiles` and hands it to :class:`Sequence`, which selects frames (start/stop/stride),
+resizes them (intrinsics scaled to match) and loads one frame at a time, so sequences of thousands
+of frames cost nothing until read.  What a tracker may see comes from :meth:`Sequence.observations`;
+poses, depth and the scene mesh from :attr:`Sequence.ground_truth`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from nerfslam.config.errors import ConfigError
+from nerfslam.config.registry import ComponentConfig
+from nerfslam.data.backproject import backproject_depth
+from nerfslam.data.errors import DataError
+from nerfslam.data.images import read_depth, read_rgb, resize_depth, resize_rgb
+from nerfslam.data.types import Frame
+from nerfslam.geometry.camera import Intrinsics
+
+BOUNDS_FRAMES = 8
+"""Frames back-projected to estimate the scene bounds when there is no mesh."""
+BOUNDS_PERCENTILE = 0.5
+"""Percentile trimmed at each end of the back-projected points (depth outliers, far walls)."""
+CAMERA_BOUNDS_PADDING = 1.0
+"""Metres added around the camera positions when they are all the bounds can come from."""
+
+
+@dataclasses.dataclass
+class DatasetConfig(ComponentConfig):
+    """What every dataset format takes: where it is, which frames, at what resolution."""
+
+    path: str = ""
+    """Folder (or index file) of the sequence."""
+    start: int = 0
+    """First frame to use (index in the source sequence)."""
+    stop: int = -1
+    """Frame to stop before (-1 = the end)."""
+    stride: int = 1
+    """Use every stride-th frame."""
+    width: int = 0
+    """Resize frames to this width (0 = native; with only one of width/height set, the other keeps
+    the aspect ratio). Intrinsics are scaled to match."""
+    height: int = 0
+    """Resize frames to this height (0 = native)."""
+
+
+@dataclasses.dataclass
+class FrameFiles:
+    """A format's index of its source sequence, before selection: ``M`` frames.
+
+    Attributes:
+        rgb: ``M`` colour image paths.
+        depth: ``M`` depth map paths (an entry None where a frame has none), or None for no depth.
+        timestamps: ``(M,)`` seconds.
+        poses: ``(M, 4, 4)`` camera-to-world, OpenCV axes; NaN where unknown.
+        depth_scale: depth PNG units per metre.
+    """
+
+    rgb: list[Path]
+    depth: list[Path | None] | None
+    timestamps: np.ndarray
+    poses: np.ndarray
+    depth_scale: float = 1000.0
+
+
+class GroundTruth:
+    """What the evaluator and oracle trackers may read and a real tracker must not.
+
+    Attributes:
+        poses: ``(N, 4, 4)`` float64 camera-to-world of the selected frames, OpenCV axes; NaN where
+            unknown.
+        mesh_path: the scene's ground-truth mesh, or None.
+        intrinsics: of :meth:`depth`.
+    """
+
+    def __init__(
+        self,
+        poses: np.ndarray,
+        depth: Callable[[int], np.ndarray | None],
+        intrinsics: Intrinsics,
+        mesh_path: Path | None = None,
+    ) -> None:
+        self.poses = poses
+        self._depth = depth
+        self.intrinsics = intrinsics
+        self.mesh_path = mesh_path
+        self._bounds: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def depth(self, i: int) -> np.ndarray | None:
+        """Ground-truth z-depth of selected frame ``i``: ``(H, W)`` float32 metres (0 = invalid) at the
+        sequence's resolution, or None when the dataset has none for it."""
+        return self._depth(i)
+
+    def bounds(self) -> np.ndarray:
+        """The scene's ``(2, 3)`` (min corner, max corner) in world metres.
+
+        From the mesh when there is one; else from the back-projected depth of a few frames
+        (trimmed by :data:`BOUNDS_PERCENTILE` at each end, and always holding the cameras); else from
+        the camera positions padded by :data:`CAMERA_BOUNDS_PADDING`.
+        """
+        if self._bounds is None:
+            self._bounds = self._compute_bounds()
+        return self._bounds.copy()
+
+    def _compute_bounds(self) -> np.ndarray:
+        if self.mesh_path is not None:
+            import trimesh
+
+            return np.asarray(trimesh.load(self.mesh_path, force="mesh").bounds, dtype=np.float64)
+        known = np.flatnonzero(np.isfinite(self.poses).all(axis=(1, 2)))
+        if known.size == 0:
+            raise DataError("ground truth has no known pose: the scene bounds cannot be estimated")
+        centres = self.poses[known, :3, 3]
+        points = []
+        for i in known[np.unique(np.linspace(0, known.size - 1, BOUNDS_FRAMES).round().astype(int))]:
+            depth = self.depth(int(i))
+            if depth is not None:
+                # Every 7th pixel is plenty for percentiles and keeps 1200x680 frames cheap.
+                points.append(backproject_depth(depth, self.intrinsics, self.poses[i])[0][::7])
+        points = np.concatenate(points) if points else np.empty((0, 3))
+        if len(points) == 0:
+            return np.stack([centres.min(0) - CAMERA_BOUNDS_PADDING, centres.max(0) + CAMERA_BOUNDS_PADDING])
+        lo = np.minimum(np.percentile(points, BOUNDS_PERCENTILE, axis=0), centres.min(0))
+        hi = np.maximum(np.percentile(points, 100 - BOUNDS_PERCENTILE, axis=0), centres.max(0))
+        return np.stack([lo, hi])
+
+
+class Sequence:
+    """Frames of one scene, selected and resized as the config says, loaded on access.
+
+    Attributes:
+        name: the scene's name.
+        source: the folder or file the sequence was read from.
+        intrinsics: of the frames as returned (after resizing).
+        native_intrinsics: of the files.
+        fps: frame rate of the source sequence.
+        native_indices: ``(N,)`` index in the source sequence of each selected frame.
+        ground_truth: poses, depth and mesh; not for trackers.
+    """
+
+    def __init__(
+        self,
+        config: DatasetConfig,
+        *,
+        name: str,
+        source: Path,
+        files: FrameFiles,
+        intrinsics: Intrinsics,
+        fps: float,
+        mesh_path: Path | None = None,
+    ) -> None:
+        if not files.rgb:
+            raise DataError(f"{source}: no frames")
+        if config.stride < 1:
+            raise ConfigError(f"dataset.stride: must be at least 1, got {config.stride}")
+        if config.start < 0 or config.width < 0 or config.height < 0:
+            raise ConfigError("dataset.start, dataset.width and dataset.height must not be negative")
+        stop = None if config.stop == -1 else config.stop
+        self.native_indices = np.arange(len(files.rgb))[config.start : stop : config.stride]
+        if self.native_indices.size == 0:
+            raise DataError(
+                f"{source}: no frames selected (start={config.start}, stop={config.stop}, "
+                f"stride={config.stride} of {len(files.rgb)} frames)"
+            )
+        self.name = name
+        self.source = source
+        self.fps = fps
+        self._files = files
+        self.native_intrinsics = intrinsics
+        self.intrinsics = intrinsics.scaled(*_target_size(intrinsics, config.width, config.height))
+        self.ground_truth = GroundTruth(
+            files.poses[self.native_indices].astype(np.float64), self._depth, self.intrinsics, mesh_path
+        )
+
+    def __len__(self) -> int:
+        return int(self.native_indices.size)
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """``(N,)`` seconds of the selected frames (what TUM trajectory files of estimates need)."""
+        return self._files.timestamps[self.native_indices].astype(np.float64)
+
+    def __getitem__(self, i: int) -> Frame:
+        """Selected frame ``i`` with its depth and pose (ground truth included)."""
+        return self._frame(self._index(i), with_ground_truth=True)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self._frame(i, with_ground_truth=True)
+
+    def observations(self) -> Iterator[Frame]:
+        """The frames as a tracker may see them: image, time and intrinsics only."""
+        for i in range(len(self)):
+            yield self._frame(i, with_ground_truth=False)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, {len(self)} frames, {self.intrinsics.width}x{self.intrinsics.height})"
+
+    def _index(self, i: int) -> int:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"frame {i} out of range for {n} frames")
+        return i % n
+
+    def _frame(self, i: int, with_ground_truth: bool) -> Frame:
+        k = int(self.native_indices[i])
+        rgb = read_rgb(self._files.rgb[k], k)
+        self._check_size(rgb, self._files.rgb[k], k)
+        depth = None
+        if with_ground_truth:
+            depth = self._native_depth(k, like=rgb)
+            depth = None if depth is None else resize_depth(depth, self.intrinsics.width, self.intrinsics.height)
+        return Frame(
+            index=i,
+            timestamp=float(self._files.timestamps[k]),
+            rgb=resize_rgb(rgb, self.intrinsics.width, self.intrinsics.height),
+            depth=depth,
+            c2w=self.ground_truth.poses[i].copy() if with_ground_truth else None,
+            intrinsics=self.intrinsics,
+        )
+
+    def _native_depth(self, k: int, like: np.ndarray | None = None) -> np.ndarray | None:
+        """Depth of source frame ``k`` at native size; ``like`` is its rgb, whose size it must have."""
+        if self._files.depth is None or self._files.depth[k] is None:
+            return None
+        path = self._files.depth[k]
+        depth = read_depth(path, self._files.depth_scale, k)
+        if like is not None and depth.shape != like.shape[:2]:
+            raise DataError(
+                f"{path}: frame {k}: depth is {depth.shape[1]}x{depth.shape[0]} but rgb "
+                f"{self._files.rgb[k]} is {like.shape[1]}x{like.shape[0]}"
+            )
+        self._check_size(depth, path, k)
+        return depth
+
+    def _depth(self, i: int) -> np.ndarray | None:
+        depth = self._native_depth(int(self.native_indices[self._index(i)]))
+        return None if depth is None else resize_depth(depth, self.intrinsics.width, self.intrinsics.height)
+
+    def _check_size(self, image: np.ndarray, path: Path, k: int) -> None:
+        expected = (self.native_intrinsics.height, self.native_intrinsics.width)
+        if image.shape[:2] != expected:
+            raise DataError(
+                f"{path}: frame {k}: image is {image.shape[1]}x{image.shape[0]}, but the sequence's "
+                f"intrinsics are for {expected[1]}x{expected[0]}"
+            )
+
+
+def _target_size(native: Intrinsics, width: int, height: int) -> tuple[int, int]:
+    """``(width, height)`` to resize to: native where both are 0, aspect kept where one is 0."""
+    if width == 0 and height == 0:
+        return native.width, native.height
+    if width == 0:
+        width = max(1, round(native.width * height / native.height))
+    if height == 0:
+        height = max(1, round(native.height * width / native.width))
+    return width, height

@@ -1,0 +1,185 @@
+"""Read an experiment's run folders (``<exp>/runs/<run_id>/``) into records for tables and plots.
+
+A run is *finished* when its ``results.json`` says ``"status": "ok"``, *failed* when it has an
+``error.txt`` (or a results.json with another status), and *unfinished* otherwise (still running, or
+killed). Only finished runs enter tables and plots; the other two are listed in ``table.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PROTOCOLS = ("train_views", "held_out")
+"""Evaluation protocols in ``results.json["metrics"]``, in table order (DESIGN.md section 6)."""
+
+IMAGE_METRICS = ("psnr", "ssim", "depth_l1_cm")
+"""Per-protocol metrics of ``results.json["metrics"][protocol]``."""
+
+CURVE_REQUIRED_COLUMNS = ("Iter", "Dt", "PSNR", "L1")
+"""Columns every ``metrics.csv`` starts with (see ``nerfslam.engine.loggers``)."""
+
+_REQUIRED_KEYS = ("run_id", "variant", "sweep_index", "scene", "metrics")
+
+
+@dataclasses.dataclass
+class RunResult:
+    """One finished run.
+
+    Attributes:
+        run_id: folder name under ``runs/``.
+        variant: the sweep variant's label (table rows, legend entries).
+        scene: the scene name (table columns).
+        sweep_index: position of the run in the sweep; orders the methods.
+        metrics: ``{protocol: {metric: value}}`` for the protocols the run evaluated; a metric that was
+            not computed (or is NaN) is absent.
+        ate_rmse_cm: trajectory error after Sim(3) alignment, when the run has one.
+        wall_s: wall-clock seconds of the run, when recorded.
+        experiment: the experiment's name, when recorded.
+        curve: ``{column: (R,) float array}`` from ``metrics.csv`` (NaN where a cell is empty), or None
+            when the run has no metrics.csv or it has no rows.
+    """
+
+    run_id: str
+    variant: str
+    scene: str
+    sweep_index: int
+    metrics: dict[str, dict[str, float]]
+    ate_rmse_cm: float | None
+    wall_s: float | None
+    experiment: str | None
+    curve: dict[str, np.ndarray] | None
+
+
+@dataclasses.dataclass
+class FailedRun:
+    """A run that ended with an error: its id and the last line of ``error.txt``."""
+
+    run_id: str
+    message: str
+
+
+@dataclasses.dataclass
+class Sweep:
+    """All run folders of one experiment: finished runs in sweep order, failed and unfinished ids."""
+
+    runs: list[RunResult]
+    failed: list[FailedRun]
+    unfinished: list[str]
+
+    @property
+    def experiment(self) -> str | None:
+        """Name of the experiment, from the first finished run that records it."""
+        return next((r.experiment for r in self.runs if r.experiment), None)
+
+
+def _number(value: Any) -> float | None:
+    """A finite-or-infinite float, or None for missing / NaN / non-numeric values."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return None if math.isnan(value) else float(value)
+
+
+def _last_error_line(path: Path) -> str:
+    lines = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    return lines[-1] if lines else "(empty error.txt)"
+
+
+def read_curve(path: Path) -> dict[str, np.ndarray] | None:
+    """Columns of a ``metrics.csv`` as float arrays ``(R,)``; None when the file has no data rows.
+
+    Empty or unparsable cells (a row cut short when a run was killed) become NaN; rows without an
+    ``Iter`` are dropped.
+
+    Raises:
+        ValueError: the header lacks one of ``Iter, Dt, PSNR, L1`` (names the file and the column).
+    """
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        header = reader.fieldnames or []
+        missing = [c for c in CURVE_REQUIRED_COLUMNS if c not in header]
+        if missing:
+            raise ValueError(f"{path}: metrics.csv lacks column(s) {', '.join(missing)} (header: {header})")
+        rows = list(reader)
+
+    def cell(text: str | None) -> float:
+        try:
+            return float(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return math.nan
+
+    columns = {name: np.array([cell(row.get(name)) for row in rows], dtype=np.float64) for name in header}
+    keep = np.isfinite(columns["Iter"])
+    if not keep.any():
+        return None
+    return {name: values[keep] for name, values in columns.items()}
+
+
+def _read_results(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object at the top level")
+    for key in _REQUIRED_KEYS:
+        if key not in data:
+            raise ValueError(f"{path}: missing key {key!r}")
+    if not isinstance(data["metrics"], dict):
+        raise ValueError(f"{path}: 'metrics' must be an object, got {type(data['metrics']).__name__}")
+    return data
+
+
+def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
+    metrics: dict[str, dict[str, float]] = {}
+    for protocol in PROTOCOLS:
+        block = data["metrics"].get(protocol)
+        if isinstance(block, dict):
+            values = {m: v for m in IMAGE_METRICS if (v := _number(block.get(m))) is not None}
+            if values:
+                metrics[protocol] = values
+    timing = data.get("timing") or {}
+    curve_path = run_dir / "metrics.csv"
+    return RunResult(
+        run_id=str(data["run_id"]),
+        variant=str(data["variant"]),
+        scene=str(data["scene"]),
+        sweep_index=int(data["sweep_index"]),
+        metrics=metrics,
+        ate_rmse_cm=_number(data["metrics"].get("ate_rmse_cm")),
+        wall_s=_number(timing.get("wall_s")),
+        experiment=data.get("experiment"),
+        curve=read_curve(curve_path) if curve_path.is_file() else None,
+    )
+
+
+def collect_runs(exp_dir: Path) -> Sweep:
+    """Read every ``exp_dir/runs/*/`` folder.
+
+    Raises:
+        FileNotFoundError: ``exp_dir/runs`` does not exist.
+        ValueError: a results.json or metrics.csv is malformed (the message names the file).
+    """
+    runs_dir = Path(exp_dir) / "runs"
+    if not runs_dir.is_dir():
+        raise FileNotFoundError(f"no run folders: {runs_dir} does not exist")
+    runs, failed, unfinished = [], [], []
+    for run_dir in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
+        results_path, error_path = run_dir / "results.json", run_dir / "error.txt"
+        data = _read_results(results_path) if results_path.is_file() else None
+        if data is not None and data.get("status", "ok") == "ok":
+            runs.append(_run_result(run_dir, data))
+        elif error_path.is_file():
+            failed.append(FailedRun(run_dir.name, _last_error_line(error_path)))
+        elif data is not None:
+            failed.append(FailedRun(run_dir.name, f"status {data.get('status')!r} in results.json"))
+        else:
+            unfinished.append(run_dir.name)
+    runs.sort(key=lambda r: (r.sweep_index, r.run_id))
+    return Sweep(runs, failed, unfinished)

@@ -1,0 +1,49 @@
+"""``nerfslam-exp data synth`` and ``data preview`` through their argparse wiring."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from nerfslam.data.commands import add_data_commands
+
+
+def run(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    add_data_commands(parser.add_subparsers(dest="data_command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_synth_writes_a_replica_scene(tmp_path, capsys):
+    out = tmp_path / "kitchen"
+    assert run(["synth", "--scene", "kitchen", "--out", str(out), "--frames", "3", "--width", "32",
+                "--height", "24", "--seed", "2"]) == 0
+    assert "wrote 3 frames of kitchen" in capsys.readouterr().out
+    assert len(list((out / "results").glob("frame*.png"))) == 3
+    assert (out / "mesh.ply").is_file() and (out / "cam_params.json").is_file()
+    assert run(["synth", "--scene", "kitchen", "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_synth_rejects_unknown_scene(tmp_path):
+    with pytest.raises(SystemExit):
+        run(["synth", "--scene", "nowhere", "--out", str(tmp_path / "x")])
+
+
+def test_preview_writes_contact_sheet_and_point_cloud(tiny_scene, tmp_path, capsys):
+    out = tmp_path / "preview"
+    assert run(["preview", str(tiny_scene), "--format", "replica", "--out", str(out), "--frames", "3"]) == 0
+    sheet = np.asarray(Image.open(out / "contact_sheet.png"))
+    assert sheet.shape[1] > 2 * 2 * 64 and sheet.shape[0] > 2 * 48  # 2 columns of rgb+depth, 2 rows
+    cloud = np.asarray(Image.open(out / "point_cloud.png").convert("RGB")).astype(float)
+    assert cloud.std() > 10  # something was drawn on the white background
+    assert "point_cloud.png" in capsys.readouterr().out
+
+
+def test_preview_reports_bad_input(tmp_path, capsys):
+    assert run(["preview", str(tmp_path / "missing"), "--format", "replica"]) == 1
+    assert "dataset folder not found" in capsys.readouterr().err

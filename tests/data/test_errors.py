@@ -1,0 +1,202 @@
+"""Each bad input gets an error that names the file and the frame (or a counted skip)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+
+import numpy as np
+import pytest
+
+from nerfslam.config.errors import ConfigError
+from nerfslam.config.registry import build
+from nerfslam.data.errors import DataError
+from nerfslam.data.formats.replica import ReplicaConfig
+from nerfslam.data.formats.transforms import TransformsConfig, write_transforms
+from nerfslam.data.formats.tum import TUMConfig, write_tum
+
+
+def replica(path, **kw):
+    return build("dataset", ReplicaConfig(name="replica", path=str(path), **kw))
+
+
+def tum(path, **kw):
+    return build("dataset", TUMConfig(name="tum", path=str(path), fx=38.4, fy=38.4, cx=31.5, cy=23.5,
+                                      image_width=64, image_height=48, **kw))
+
+
+@pytest.fixture
+def tum_copy(tiny_scene, tmp_path):
+    write_tum(tmp_path / "tum", replica(tiny_scene))
+    return tmp_path / "tum"
+
+
+@pytest.fixture
+def transforms_copy(tiny_scene, tmp_path):
+    source = replica(tiny_scene)
+    write_transforms(tmp_path / "nerf", source, source.intrinsics)
+    return tmp_path / "nerf"
+
+
+def test_missing_folder(tmp_path):
+    with pytest.raises(DataError, match="nowhere: dataset folder not found"):
+        replica(tmp_path / "nowhere")
+    with pytest.raises(DataError, match="nowhere: dataset folder not found"):
+        tum(tmp_path / "nowhere")
+    with pytest.raises(DataError, match=r"nowhere: transforms.json not found"):
+        build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nowhere")))
+
+
+def test_missing_files(scene_copy, tum_copy):
+    (scene_copy / "results" / "depth000004.png").unlink()
+    with pytest.raises(DataError, match=r"depth000004.png: frame 4: depth file not found"):
+        replica(scene_copy)
+    (tum_copy / "groundtruth.txt").unlink()
+    with pytest.raises(DataError, match=r"groundtruth.txt: file not found"):
+        tum(tum_copy)
+
+
+def test_missing_image_is_named_when_read(scene_copy):
+    (scene_copy / "results" / "frame000002.png").rename(scene_copy / "results" / "frame000002.jpg")
+    sequence = replica(scene_copy)  # .jpg and .png both count as frames
+    (scene_copy / "results" / "frame000002.jpg").unlink()
+    with pytest.raises(DataError, match=r"frame000002.jpg: frame 2: file not found"):
+        sequence[2]
+
+
+def test_missing_trajectory(scene_copy):
+    (scene_copy / "traj.txt").unlink()
+    with pytest.raises(DataError, match=r"traj.txt: trajectory file not found"):
+        replica(scene_copy)
+
+
+def test_no_frames(scene_copy, tum_copy, transforms_copy):
+    for path in (scene_copy / "results").iterdir():
+        path.unlink()
+    with pytest.raises(DataError, match=r"results: no frames"):
+        replica(scene_copy)
+    (tum_copy / "associations.txt").write_text("# nothing\n")
+    with pytest.raises(DataError, match=r"associations.txt: no frames"):
+        tum(tum_copy)
+    meta = json.loads((transforms_copy / "transforms.json").read_text())
+    (transforms_copy / "transforms.json").write_text(json.dumps({**meta, "frames": []}))
+    with pytest.raises(DataError, match=r"transforms.json: no frames"):
+        build("dataset", TransformsConfig(name="transforms", path=str(transforms_copy)))
+
+
+def test_empty_selection(tiny_scene):
+    with pytest.raises(DataError, match=r"no frames selected \(start=20"):
+        replica(tiny_scene, start=20)
+    with pytest.raises(ConfigError, match="dataset.stride"):
+        replica(tiny_scene, stride=0)
+
+
+def test_truncated_image(scene_copy):
+    path = scene_copy / "results" / "frame000003.png"
+    path.write_bytes(path.read_bytes()[:200])
+    sequence = replica(scene_copy)
+    sequence[2]  # the other frames still load
+    with pytest.raises(DataError, match=r"frame000003.png: frame 3: unreadable or truncated image"):
+        sequence[3]
+
+
+def test_rgb_and_depth_of_different_sizes(scene_copy):
+    from PIL import Image
+
+    depth = scene_copy / "results" / "depth000001.png"
+    Image.open(depth).resize((32, 24)).save(depth)
+    with pytest.raises(DataError, match=r"depth000001.png: frame 1: depth is 32x24 but rgb .*frame000001.png is 64x48"):
+        replica(scene_copy)[1]
+
+
+def test_image_of_another_size_than_the_intrinsics(scene_copy):
+    camera = json.loads((scene_copy / "cam_params.json").read_text())
+    camera["camera"]["w"] = 80
+    (scene_copy / "cam_params.json").write_text(json.dumps(camera))
+    with pytest.raises(DataError, match=r"frame000000.png: frame 0: image is 64x48, but the sequence's intrinsics are for 80x48"):
+        replica(scene_copy)[0]
+
+
+def test_non_finite_and_negative_depths(transforms_copy):
+    meta = json.loads((transforms_copy / "transforms.json").read_text())
+    bad = np.ones((48, 64), np.float32)
+    bad[3, 4] = np.inf
+    np.save(transforms_copy / "depths" / "bad0.npy", bad)
+    bad[3, 4] = -1.0
+    np.save(transforms_copy / "depths" / "bad1.npy", bad)
+    meta["frames"][0]["depth_path"] = "depths/bad0.npy"
+    meta["frames"][1]["depth_path"] = "depths/bad1.npy"
+    (transforms_copy / "transforms.json").write_text(json.dumps(meta))
+    sequence = build("dataset", TransformsConfig(name="transforms", path=str(transforms_copy)))
+    with pytest.raises(DataError, match=r"bad0.npy: frame 0: 1 non-finite depth values"):
+        sequence[0]
+    with pytest.raises(DataError, match=r"bad1.npy: frame 1: 1 negative depth values"):
+        sequence[1]
+
+
+def test_pose_that_is_not_rigid(scene_copy, tum_copy, transforms_copy):
+    rows = (scene_copy / "traj.txt").read_text().splitlines()
+    values = np.array(rows[5].split(), float).reshape(4, 4)
+    values[:3, :3] *= 1.1
+    rows[5] = " ".join(map(str, values.ravel()))
+    (scene_copy / "traj.txt").write_text("\n".join(rows) + "\n")
+    with pytest.raises(DataError, match=r"traj.txt: line 6 \(frame 5\): pose is not a rigid transform"):
+        replica(scene_copy)
+
+    lines = (tum_copy / "groundtruth.txt").read_text().splitlines()
+    fields = lines[3].split()
+    fields[-1] = str(float(fields[-1]) + 0.5)
+    lines[3] = " ".join(fields)
+    (tum_copy / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"groundtruth.txt: entry 2 \(t=.*\): pose is not a rigid transform"):
+        tum(tum_copy)
+
+    meta = json.loads((transforms_copy / "transforms.json").read_text())
+    meta["frames"][4]["transform_matrix"][0][0] = 3.0
+    (transforms_copy / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(DataError, match=r"transforms.json: frame 4: pose is not a rigid transform"):
+        build("dataset", TransformsConfig(name="transforms", path=str(transforms_copy)))
+
+
+@pytest.mark.parametrize("kind", ["unsorted", "duplicate"])
+def test_unsorted_or_duplicate_timestamps(tum_copy, kind):
+    (tum_copy / "associations.txt").unlink()
+    lines = (tum_copy / "rgb.txt").read_text().splitlines()
+    if kind == "unsorted":
+        lines[4], lines[5] = lines[5], lines[4]
+    else:
+        lines[5] = lines[4]
+    (tum_copy / "rgb.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=rf"rgb.txt: entry 3: {kind} timestamp"):
+        tum(tum_copy)
+
+
+def test_frame_without_ground_truth_is_skipped_or_an_error(tum_copy, caplog):
+    lines = (tum_copy / "groundtruth.txt").read_text().splitlines()
+    del lines[3:6]  # frames 2, 3, 4 lose their poses (timestamps 1/15 s apart)
+    (tum_copy / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    with caplog.at_level(logging.WARNING):
+        sequence = tum(tum_copy)
+    assert len(sequence) == 5
+    assert "skipping 3 of 8 frames with no ground-truth pose" in caplog.text
+    with pytest.raises(DataError, match=r"groundtruth.txt: frame 2 \(.*png, t=0.066667\) has no ground-truth pose"):
+        tum(tum_copy, missing_pose="error")
+
+
+def test_tum_rgb_without_depth_is_skipped_with_a_count(tum_copy, caplog):
+    (tum_copy / "associations.txt").unlink()
+    lines = (tum_copy / "depth.txt").read_text().splitlines()
+    del lines[4]
+    (tum_copy / "depth.txt").write_text("\n".join(lines) + "\n")
+    with caplog.at_level(logging.WARNING):
+        sequence = tum(tum_copy)
+    assert len(sequence) == 7 and "skipping 1 of 8 rgb frames with no depth image" in caplog.text
+
+
+def test_tum_camera_must_be_known(tum_copy, tmp_path):
+    with pytest.raises(ConfigError, match="cannot tell the TUM camera from the folder name 'tum'"):
+        build("dataset", TUMConfig(name="tum", path=str(tum_copy)))
+    named = shutil.copytree(tum_copy, tmp_path / "rgbd_dataset_freiburg2_desk")
+    sequence = build("dataset", TUMConfig(name="tum", path=str(named)))
+    assert sequence.native_intrinsics.fx == 520.9 and sequence.name == "freiburg2_desk"

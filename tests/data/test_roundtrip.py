@@ -1,0 +1,104 @@
+"""Writers then readers give back the same frames, poses and intrinsics; evo reads our trajectories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from nerfslam.config.registry import build
+from nerfslam.data.errors import DataError
+from nerfslam.data.formats.replica import REPLICA_CAMERA, ReplicaConfig, write_replica
+from nerfslam.data.formats.transforms import TransformsConfig, write_transforms
+from nerfslam.data.formats.tum import TUMConfig, read_tum_trajectory, write_tum, write_tum_trajectory
+
+
+def replica(path, **kw):
+    return build("dataset", ReplicaConfig(name="replica", path=str(path), **kw))
+
+
+def assert_same_frames(a, b, depth_atol=0.0, pose_atol=0.0, time_atol=0.0):
+    assert len(a) == len(b) and a.intrinsics == b.intrinsics
+    for fa, fb in zip(a, b):
+        assert fa.index == fb.index
+        np.testing.assert_array_equal(fa.rgb, fb.rgb)
+        np.testing.assert_allclose(fa.depth, fb.depth, rtol=0, atol=depth_atol)
+        np.testing.assert_allclose(fa.c2w, fb.c2w, rtol=0, atol=pose_atol)
+        assert abs(fa.timestamp - fb.timestamp) <= time_atol
+
+
+def test_replica_round_trip(tiny_scene, tmp_path):
+    source = replica(tiny_scene)
+    write_replica(tmp_path / "copy", source, source.intrinsics)
+    assert_same_frames(source, replica(tmp_path / "copy"))
+
+
+def test_tum_round_trip(tiny_scene, tmp_path):
+    source = replica(tiny_scene)
+    write_tum(tmp_path / "tum", source)
+    K = source.intrinsics
+    back = build("dataset", TUMConfig(name="tum", path=str(tmp_path / "tum"), fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy,
+                                      image_width=K.width, image_height=K.height))
+    # Depth requantised from 1/6553.5 m to 1/5000 m steps; poses through 9-decimal quaternions.
+    assert_same_frames(source, back, depth_atol=0.5 / 5000 + 1e-6, pose_atol=1e-7, time_atol=1e-6)
+    (tmp_path / "tum" / "associations.txt").unlink()  # pairing by timestamps gives the same frames
+    again = build("dataset", TUMConfig(name="tum", path=str(tmp_path / "tum"), fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy,
+                                       image_width=K.width, image_height=K.height))
+    assert_same_frames(back, again)
+
+
+def test_transforms_round_trip(tiny_scene, tmp_path):
+    source = replica(tiny_scene)
+    write_transforms(tmp_path / "nerf", source, source.intrinsics)
+    back = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf" / "transforms.json")))
+    assert_same_frames(source, back, depth_atol=1e-6, pose_atol=1e-12)
+
+
+def test_transforms_opengl_axes_and_camera_angle(tiny_scene, tmp_path):
+    """transform_matrix is OpenGL (camera looks down -z); camera_angle_x gives the focal length."""
+    import json
+
+    source = replica(tiny_scene)
+    write_transforms(tmp_path / "nerf", source, source.intrinsics)
+    meta = json.loads((tmp_path / "nerf" / "transforms.json").read_text())
+    stored = np.array(meta["frames"][0]["transform_matrix"])
+    np.testing.assert_allclose(stored[:3, 2], -source.ground_truth.poses[0][:3, 2])  # backward = -forward
+    for key in ("fl_x", "fl_y", "w", "h"):
+        del meta[key]
+    meta["camera_angle_x"] = 2 * np.arctan(32 / source.intrinsics.fx)
+    (tmp_path / "nerf" / "transforms.json").write_text(json.dumps(meta))
+    back = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf")))
+    assert back.intrinsics.width == 64 and back.intrinsics.fy == pytest.approx(source.intrinsics.fx)
+
+
+def test_replica_defaults_without_cam_params(scene_copy):
+    (scene_copy / "cam_params.json").unlink()
+    sequence = replica(scene_copy)
+    assert (sequence.native_intrinsics.width, sequence.native_intrinsics.fx) == (REPLICA_CAMERA["w"], 600.0)
+    with pytest.raises(DataError, match="intrinsics are for 1200x680"):
+        sequence[0]
+
+
+def test_tum_trajectory_round_trip_and_evo(tmp_path):
+    rng = np.random.default_rng(0)
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(size=(5, 3))).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(5, 3))
+    stamps = 1341841873.4 + np.arange(5) / 30
+    path = tmp_path / "traj.tum"
+    write_tum_trajectory(path, stamps, poses)
+    back_stamps, back = read_tum_trajectory(path)
+    np.testing.assert_allclose(back_stamps, stamps, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(back, poses, atol=1e-8)
+    file_interface = pytest.importorskip("evo.tools.file_interface")
+    trajectory = file_interface.read_tum_trajectory_file(str(path))
+    np.testing.assert_allclose(trajectory.positions_xyz, poses[:, :3, 3], atol=1e-8)
+    np.testing.assert_allclose(np.stack(trajectory.poses_se3), poses, atol=1e-8)
+
+
+def test_trajectory_writer_rejects_unknown_poses(tmp_path):
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[1] = np.nan
+    with pytest.raises(DataError, match="pose 1: pose is not a finite 4x4 matrix"):
+        write_tum_trajectory(tmp_path / "t.txt", np.array([0.0, 1.0]), poses)
+    assert not (tmp_path / "t.txt").exists()

@@ -1,0 +1,108 @@
+"""The nerfslam-exp command line: help, dry runs, config errors, and a sweep that survives SIGKILL."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+import toy_components  # noqa: F401
+from nerfslam.cli import main
+
+EXP = textwrap.dedent("""
+    name: cli_toy
+    plugins: [toy_components]
+    dataset: {name: toy, frames: 8, sleep_s: 0.0}
+    tracker: {name: toy, every: 2}
+    covariance: {name: toy}
+    mapper: {name: toy}
+    trainer: {max_steps: 10, eval_every_steps: 5, progress: false}
+    log: {tensorboard: false}
+    sweep:
+      variants:
+        no depth: {mapper.rate: 0.1}
+        raw depth: {mapper.rate: 0.25}
+        weighted depth: {mapper.rate: 0.3}
+""")
+
+
+@pytest.fixture
+def experiment(tmp_path):
+    path = tmp_path / "cli_toy.yaml"
+    path.write_text(EXP)
+    return path
+
+
+def nerfslam_exp(*args, **kwargs):
+    return subprocess.run([sys.executable, "-m", "nerfslam.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=300, **kwargs)
+
+
+@pytest.mark.parametrize("args", [["--help"], ["run", "--help"], ["report", "--help"], ["data", "--help"]])
+def test_help(args, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(args)
+    assert exit_.value.code == 0
+    assert "usage: nerfslam-exp" in capsys.readouterr().out
+
+
+def test_dry_run_lists_variants(experiment, capsys, tmp_path):
+    assert main([str(experiment), "--dry-run", "--out", str(tmp_path / "o")]) == 0
+    out = capsys.readouterr().out
+    for run_id, label, rate in [("no-depth", "no depth", 0.1), ("raw-depth", "raw depth", 0.25),
+                                ("weighted-depth", "weighted depth", 0.3)]:
+        assert f"- {run_id}  [{label}]" in out and f"mapper.rate = {rate}" in out
+    assert not (tmp_path / "o").exists()
+    assert main([str(experiment), "--dry-run", "--variant", "raw*"]) == 0
+    assert "raw-depth" in (out := capsys.readouterr().out) and "no-depth" not in out
+
+
+def test_misspelt_key_exits_nonzero_naming_key_and_suggestion(experiment, capsys):
+    assert main([str(experiment), "mapper.rat=0.5", "--dry-run"]) != 0
+    err = capsys.readouterr().err
+    assert "mapper.rat" in err and "did you mean rate?" in err and "command line" in err
+
+
+def test_sweep_killed_with_sigkill_resumes(experiment, tmp_path):
+    out = tmp_path / "out"
+    slow = ["dataset.sleep_s=0.15"]  # ~1.5 s of frame reading per run: time to kill it mid-sweep
+    process = subprocess.Popen([sys.executable, "-m", "nerfslam.cli", str(experiment), *slow, "--out", str(out)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    first = out / "runs" / "no-depth" / "results.json"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert first.exists(), "the first run never finished"
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    time.sleep(0.5)
+    finished_before = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("runs/*/results.json")}
+    assert "weighted-depth" not in finished_before
+    result = nerfslam_exp(experiment, *slow, "--out", out)
+    assert result.returncode == 0, result.stderr
+    for run_id, mtime in finished_before.items():
+        assert (out / "runs" / run_id / "results.json").stat().st_mtime_ns == mtime
+        assert f"skip {run_id}" in result.stdout
+    for run_id in ("no-depth", "raw-depth", "weighted-depth"):
+        assert json.loads((out / "runs" / run_id / "results.json").read_text())["status"] == "ok"
+    assert (out / "table.md").is_file() and (out / "table.csv").is_file()
+    assert not list(out.rglob(".*.tmp*"))
+
+
+def test_failed_run_gives_nonzero_exit_and_names_it(experiment, tmp_path):
+    result = nerfslam_exp(experiment, "dataset.fail_at=3", "--variant", "no depth", "--out", tmp_path / "o")
+    assert result.returncode == 1
+    assert "FAILED no-depth" in result.stdout and "no-depth" in result.stderr
+
+
+def test_report_subcommand(experiment, tmp_path):
+    out = tmp_path / "o"
+    assert nerfslam_exp(experiment, "--variant", "raw depth", "--out", out).returncode == 0
+    (out / "table.md").unlink()
+    result = nerfslam_exp("report", out)
+    assert result.returncode == 0 and (out / "table.md").is_file()
+    assert nerfslam_exp("report", tmp_path / "nothing").returncode == 2
