@@ -1,0 +1,259 @@
+"""Throughput benchmarks of nerfslam's hot paths; prints one JSON object.
+
+    python experiments/benchmark.py                    # every section
+    python experiments/benchmark.py --only hashgrid    # chosen sections
+
+A section is a function ``(args) -> dict`` registered in :data:`SECTIONS`; its options are added in
+:func:`parse_args`.  Timings are medians of ``--repeats`` runs after ``--warmup`` runs.  Implementations
+are timed interleaved within one run: on a shared machine the absolute numbers include the other
+processes' load, so compare the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import multiprocessing
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from typing import Callable
+
+import torch
+
+from nerfslam.mapping.nerf import hashgrid_fused
+from nerfslam.mapping.nerf.hashgrid import HashGrid
+
+HASHGRID_CONFIG = dict(num_levels=16, features_per_level=2, log2_table_size=19, base_resolution=16,
+                       max_resolution=2048)
+"""The grid of the issue's target (Instant-NGP's default)."""
+
+NERFSTUDIO_FORWARD_BACKWARD_S = 1.27
+"""nerfstudio's pure-PyTorch HashEncoding, forward+backward of 2^17 points at HASHGRID_CONFIG, measured
+on a 2-core machine like ours (shared/notes/cpu-performance.md); the target is 5x faster."""
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
+
+
+def _proc_status_mb(field: str) -> float:
+    with open("/proc/self/status") as status:
+        line = next(line for line in status if line.startswith(field + ":"))
+    return int(line.split()[1]) / 2**10  # kB
+
+
+def first_call_memory(fn: Callable[[], object]) -> dict[str, float] | None:
+    """Peak RSS while ``fn()`` runs and its rise over the RSS before (Linux ``VmHWM``; ``None`` elsewhere).
+
+    Meant for a fresh process: later calls reuse memory the allocator kept, which hides their peaks.
+    """
+    try:
+        before = _proc_status_mb("VmRSS")
+    except OSError:
+        return None
+    fn()
+    peak = _proc_status_mb("VmHWM")
+    return {"peak_rss_mb": round(peak, 1), "peak_rss_rise_mb": round(peak - before, 1)}
+
+
+def in_fresh_process(fn: Callable, *args):
+    """``fn(*args)`` in a new interpreter (spawned: its peak RSS starts from nothing)."""
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def interleaved_medians(steps: dict[str, Callable[[], object]], repeats: int, warmup: int) -> dict[str, dict]:
+    """Median wall time (``wall_s``) and process CPU time, all threads (``cpu_s``), of each step; the
+    steps run in turn each round so that all see the same load.  On a loaded machine wall time also
+    counts waiting for a core, which CPU time does not."""
+    samples: dict[str, dict[str, list[float]]] = {name: {"wall_s": [], "cpu_s": []} for name in steps}
+    for round_ in range(warmup + repeats):
+        for name, fn in steps.items():
+            wall, cpu = time.perf_counter(), time.process_time()
+            fn()
+            if round_ >= warmup:
+                samples[name]["wall_s"].append(time.perf_counter() - wall)
+                samples[name]["cpu_s"].append(time.process_time() - cpu)
+    return {name: {key: statistics.median(values) for key, values in times.items()}
+            for name, times in samples.items()}
+
+
+def _hashgrid_inputs(implementation: str, points: int, seed: int):
+    torch.manual_seed(seed)
+    grid = HashGrid(**HASHGRID_CONFIG, implementation=implementation)
+    generator = torch.Generator().manual_seed(seed)
+    return grid, torch.rand(points, 3, generator=generator), torch.randn(points, grid.output_dim, generator=generator)
+
+
+def _hashgrid_steps(grid: HashGrid, points: torch.Tensor, grad_out: torch.Tensor) -> dict[str, Callable[[], None]]:
+    """What the mapper does with the encoding: forward (recording autograd), and forward+backward to the
+    table, without and with the point gradient that pose refinement needs."""
+
+    def forward() -> None:
+        grid(points)
+
+    def forward_backward(point_grad: bool = False) -> None:
+        grid(points.requires_grad_(point_grad)).backward(grad_out)
+        # Dropped so that each call, and its memory peak, includes allocating the gradients.
+        grid.table.grad = points.grad = None
+        points.requires_grad_(False)
+
+    return {"forward": forward, "forward_backward": forward_backward,
+            "forward_backward_point_grad": lambda: forward_backward(True)}
+
+
+def _hashgrid_memory(implementation: str, points: int, seed: int, threads: int) -> dict[str, float] | None:
+    torch.set_num_threads(threads)
+    steps = _hashgrid_steps(*_hashgrid_inputs(implementation, points, seed))
+    return first_call_memory(steps["forward_backward"])
+
+
+def bench_hashgrid(args: argparse.Namespace) -> dict:
+    """Hash-grid points/s, fused kernel vs plain PyTorch, at HASHGRID_CONFIG."""
+    n = args.hashgrid_points
+    implementations = ["plain"]
+    result: dict = {"config": HASHGRID_CONFIG, "points": n}
+    if hashgrid_fused.load_kernel() is None:
+        result["fused"] = {"unavailable": hashgrid_fused.kernel_error()}
+    else:
+        implementations.insert(0, "fused")
+    steps = {f"{impl}/{step}": fn for impl in implementations
+             for step, fn in _hashgrid_steps(*_hashgrid_inputs(impl, n, args.seed)).items()}
+    seconds = interleaved_medians(steps, args.repeats, args.warmup)
+    for impl in implementations:
+        entry = {}
+        for key, value in seconds.items():
+            if key.startswith(f"{impl}/"):
+                step = key.split("/", 1)[1]
+                entry[f"{step}_s"] = round(value["wall_s"], 4)
+                entry[f"{step}_cpu_s"] = round(value["cpu_s"], 4)
+                entry[f"{step}_points_per_s"] = round(n / value["wall_s"])
+        entry["forward_backward_memory"] = in_fresh_process(_hashgrid_memory, impl, n, args.seed, args.threads)
+        result[impl] = entry
+    if "fused" in implementations:
+        result["speedup_fused_over_plain"] = {
+            step: round(seconds[f"plain/{step}"]["wall_s"] / seconds[f"fused/{step}"]["wall_s"], 2)
+            for step in ("forward", "forward_backward", "forward_backward_point_grad")}
+        target = NERFSTUDIO_FORWARD_BACKWARD_S / 5
+        result["target"] = {"nerfstudio_forward_backward_s": NERFSTUDIO_FORWARD_BACKWARD_S,
+                            "forward_backward_s_max": round(target, 3),
+                            "met": result["fused"]["forward_backward_s"] <= target}
+    return result
+
+
+MAPPER_VARIANTS = {
+    "fused_compiled": dict(hashgrid_implementation="fused", compile_mlps=True),
+    "fused_eager": dict(hashgrid_implementation="fused", compile_mlps=False),
+    "plain_eager": dict(hashgrid_implementation="plain", compile_mlps=False),
+}
+"""Mapper configurations timed side by side (all bfloat16 MLPs, stratified samples, HASHGRID_CONFIG)."""
+
+
+def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, seed: int = 0):
+    """Keyframes of random colour looking out from a circle at walls 2 m away (stratified sampling
+    cost does not depend on the content)."""
+    import math
+
+    from nerfslam.geometry.camera import Intrinsics
+    from nerfslam.geometry.lie import so3_exp
+    from nerfslam.tracking.packet import KeyframePacket
+
+    generator = torch.Generator().manual_seed(seed)
+    angles = torch.arange(keyframes) * (2 * math.pi / keyframes)
+    poses = torch.eye(4).repeat(keyframes, 1, 1)
+    poses[:, :3, :3] = so3_exp(torch.stack([torch.zeros_like(angles), angles, torch.zeros_like(angles)], -1))
+    poses[:, :3, 3] = 0.5 * torch.stack([torch.sin(angles), torch.zeros_like(angles), torch.cos(angles)], -1)
+    depths = torch.full((keyframes, height, width), 2.0)
+    return KeyframePacket(
+        frame_ids=torch.arange(keyframes), poses=poses, pose_covariances=torch.eye(6).repeat(keyframes, 1, 1),
+        images=torch.rand(keyframes, height, width, 3, generator=generator), depths=depths,
+        depth_variances=torch.full_like(depths, 1e-4),
+        intrinsics=Intrinsics(0.8 * width, 0.8 * width, width / 2, height / 2, width, height),
+    )
+
+
+def _mapper(variant: str, args: argparse.Namespace):
+    from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig
+
+    config = NeRFMapperConfig(**HASHGRID_CONFIG, **MAPPER_VARIANTS[variant], rays_per_batch=args.mapper_rays,
+                              samples_per_ray=args.mapper_samples)
+    mapper = NeRFMapper(config, seed=args.seed, bounds=[[-3.0, -3.0, -3.0], [3.0, 3.0, 3.0]])
+    mapper.add_packet(_mapper_packet(seed=args.seed))
+    return mapper
+
+
+def _mapper_memory(variant: str, args: argparse.Namespace) -> dict[str, float] | None:
+    torch.set_num_threads(args.threads)
+    mapper = _mapper(variant, args)
+    mapper.step()  # compile (when asked) before measuring
+    return first_call_memory(lambda: [mapper.step() for _ in range(3)])
+
+
+def bench_mapper(args: argparse.Namespace) -> dict:
+    """Full NeRF mapper iterations/s (sampling, field, rendering, loss, backward, Adam) at
+    ``--mapper-rays`` x ``--mapper-samples``, fused hash grid (compiled / eager MLPs) vs plain."""
+    variants = [v for v in MAPPER_VARIANTS if hashgrid_fused.load_kernel() is not None or v.startswith("plain")]
+    mappers, first_step_s = {}, {}
+    for variant in variants:
+        mappers[variant] = _mapper(variant, args)
+        start = time.perf_counter()
+        mappers[variant].step()
+        first_step_s[variant] = round(time.perf_counter() - start, 2)
+    seconds = interleaved_medians({v: m.step for v, m in mappers.items()}, args.repeats, args.warmup)
+    result: dict = {"hashgrid": HASHGRID_CONFIG, "rays": args.mapper_rays, "samples_per_ray": args.mapper_samples}
+    for variant in variants:
+        wall, cpu = seconds[variant]["wall_s"], seconds[variant]["cpu_s"]
+        result[variant] = {"step_s": round(wall, 4), "step_cpu_s": round(cpu, 4), "iterations_per_s": round(1 / wall, 2),
+                           "first_step_s": first_step_s[variant],
+                           "memory": in_fresh_process(_mapper_memory, variant, args)}
+    if "fused_compiled" in result:
+        result["target"] = {"iterations_per_s_min": 6, "met": result["fused_compiled"]["iterations_per_s"] >= 6}
+    return result
+
+
+SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {
+    "hashgrid": bench_hashgrid,
+    "mapper": bench_mapper,
+}
+"""Section name -> benchmark; each returns a JSON-serialisable dict."""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="sections to run (default: all)")
+    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (median)")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed runs first")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--hashgrid-points", type=int, default=2**17, help="points per hash-grid call")
+    parser.add_argument("--mapper-rays", type=int, default=4096, help="rays per mapper step")
+    parser.add_argument("--mapper-samples", type=int, default=48, help="stratified samples per ray")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    report: dict = {"conditions": {
+        "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        "cpu_count": os.cpu_count(), "threads": args.threads, "repeats": args.repeats, "warmup": args.warmup,
+        "load_average_before": [round(v, 2) for v in os.getloadavg()],
+        "note": "absolute timings include other processes' load; compare implementations by their ratios"}}
+    for name in args.only or SECTIONS:
+        report[name] = SECTIONS[name](args)
+    report["conditions"]["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
+    report["conditions"]["peak_rss_mb"] = round(peak_rss_mb(), 1)
+    print(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()

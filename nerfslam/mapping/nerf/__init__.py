@@ -1,0 +1,1 @@
+"""Hash-grid neural radiance field mapper (paper Sec. 3.2): encoding, field, sampling, rendering, losses."""

@@ -1,0 +1,208 @@
+"""The fused CPU hash encoding: builds ``_kernels/hashgrid.c`` at first use and wraps it in autograd.
+
+The kernel is plain C with OpenMP, compiled with the system C compiler (``$CC``, else ``cc``) into a
+cache folder (``$NERFSLAM_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/nerfslam`` or ``~/.cache/nerfslam``)
+keyed by a hash of the source, compiler and flags, and loaded with :mod:`ctypes`.  Plain C keeps the
+build to about a second and free of the torch ABI; ``torch.utils.cpp_extension`` would take a minute on
+two cores.  When no compiler works, :func:`load_kernel` returns ``None`` and :func:`kernel_error` says
+why, so that :class:`~nerfslam.mapping.nerf.hashgrid.HashGrid` can fall back to its plain path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("_kernels") / "hashgrid.c"
+"""The kernel's C source."""
+
+CFLAGS = (("-O3", "-fopenmp", "-shared", "-fPIC"), ("-O3", "-shared", "-fPIC"))
+"""Compiler flags, tried in turn: the second builds a single-threaded kernel for compilers without
+OpenMP (Apple's clang).  No ``-march=native``: a cache folder shared by different machines must stay
+loadable on all of them, and gathers bound by memory gain little from wider vector units."""
+
+KERNEL_DTYPES = (torch.float32, torch.float64)
+"""Table/point dtypes the kernel is built for."""
+
+GRAIN = 2**16
+"""Point-levels per thread: smaller calls run on fewer threads, since waking and joining a thread costs
+more than it saves there (milliseconds on a loaded machine)."""
+
+_SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
+_lock = threading.Lock()
+_state: dict[str, object] = {}
+
+
+def cache_dir() -> Path:
+    """Folder holding the compiled kernels."""
+    if "NERFSLAM_KERNEL_CACHE" in os.environ:
+        return Path(os.environ["NERFSLAM_KERNEL_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "nerfslam"
+
+
+def _build(compiler: str, flags: tuple[str, ...], target: Path) -> None:
+    """Compiles :data:`SOURCE` into ``target`` atomically (parallel processes may race here)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        proc = subprocess.run([compiler, *flags, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} {' '.join(flags)} failed on {SOURCE}:\n{proc.stderr.strip()}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _build_cached(compiler: str) -> Path:
+    """A cached build for one of :data:`CFLAGS`, else a new build for the first that compiles."""
+    targets = []
+    for flags in CFLAGS:
+        key = "\0".join([SOURCE.read_text(), compiler, *flags, sys.platform, platform.machine()])
+        targets.append((flags, cache_dir() / f"hashgrid-{hashlib.sha256(key.encode()).hexdigest()[:16]}.so"))
+    for _, target in targets:
+        if target.is_file():
+            return target
+    errors = []
+    for flags, target in targets:
+        try:
+            _build(compiler, flags, target)
+            return target
+        except RuntimeError as exc:
+            errors.append(str(exc))
+    raise RuntimeError("\n".join(errors))
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    ptr, i64, c_int = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+    # points/table/grad, resolution, offset, dense, n, num_levels, F, num_threads, result
+    for suffix in _SUFFIX.values():
+        for kind, num_arrays in (("forward", 5), ("backward_table", 5), ("backward_points", 6)):
+            # getattr caches the function object; lib[name] would return a fresh, undeclared one.
+            fn = getattr(lib, f"hashgrid_{kind}_{suffix}")
+            fn.argtypes = [ptr] * num_arrays + [i64] * 3 + [c_int, ptr]
+            fn.restype = None
+
+
+def load_kernel() -> ctypes.CDLL | None:
+    """The compiled kernel library, building it on the first call; ``None`` if that failed."""
+    with _lock:
+        if "lib" in _state:
+            return _state["lib"]  # type: ignore[return-value]
+        lib, error = None, None
+        try:
+            if not SOURCE.is_file():
+                raise RuntimeError(f"kernel source {SOURCE} is missing from the installation")
+            compiler = shutil.which(os.environ.get("CC", "cc"))
+            if compiler is None:
+                raise RuntimeError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r})")
+            lib = ctypes.CDLL(str(_build_cached(compiler)))
+            _declare(lib)
+        except (OSError, RuntimeError, AttributeError) as exc:
+            error = str(exc)
+        _state["lib"], _state["error"] = lib, error
+        return lib
+
+
+def kernel_error() -> str | None:
+    """Why the kernel could not be loaded, or ``None`` (also before the first :func:`load_kernel`)."""
+    return _state.get("error")  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class LevelLayout:
+    """Where each level lives in the table, as the kernel reads it (CPU tensors).
+
+    resolution: ``(L,)`` int64 cells per axis; offset: ``(L + 1,)`` int64 first row of each level
+    (the last entry is the row count); dense: ``(L,)`` uint8, 1 where the level is indexed densely.
+    """
+
+    resolution: torch.Tensor
+    offset: torch.Tensor
+    dense: torch.Tensor
+
+    @classmethod
+    def of(cls, resolutions: tuple[int, ...], offsets: tuple[int, ...], dense: tuple[bool, ...]) -> "LevelLayout":
+        return cls(
+            torch.tensor(resolutions, dtype=torch.int64),
+            torch.tensor(offsets, dtype=torch.int64),
+            torch.tensor(dense, dtype=torch.uint8),
+        )
+
+
+def _threads(n: int, num_levels: int) -> int:
+    """Threads for ``n`` points: torch's setting, fewer for small calls (see :data:`GRAIN`)."""
+    return max(1, min(torch.get_num_threads(), num_levels, n * num_levels // GRAIN))
+
+
+def _call(kind: str, dtype: torch.dtype, *tensors: torch.Tensor, layout: LevelLayout, n: int, features: int,
+          result: torch.Tensor, num_threads: int) -> None:
+    lib = load_kernel()
+    if lib is None:
+        raise RuntimeError(f"fused hash-grid kernel unavailable: {kernel_error()}")
+    num_levels = layout.resolution.numel()
+    fn = getattr(lib, f"hashgrid_{kind}_{_SUFFIX[dtype]}")
+    fn(*(t.data_ptr() for t in tensors), layout.resolution.data_ptr(), layout.offset.data_ptr(),
+       layout.dense.data_ptr(), n, num_levels, features, num_threads, result.data_ptr())
+
+
+class FusedHashEncoding(torch.autograd.Function):
+    """``points (N, 3)``, ``table (rows, F)`` -> ``features (N, L * F)``, CPU, float32 or float64.
+
+    Both inputs must be contiguous and of the same dtype.  The backward saves only the points (and a
+    reference to the table) and recomputes corners and weights; the point gradient is computed only
+    when the points require it (it costs about one more forward).  Not twice differentiable.
+    """
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, table: torch.Tensor, layout: LevelLayout) -> torch.Tensor:
+        # The kernel reads raw memory: anything else would be read as garbage, so refuse it here.
+        if not (points.device.type == table.device.type == "cpu" and points.dtype == table.dtype
+                and table.dtype in KERNEL_DTYPES and points.is_contiguous() and table.is_contiguous()
+                and points.ndim == 2 and points.shape[1] == 3 and table.ndim == 2
+                and table.shape[0] == int(layout.offset[-1])):
+            raise ValueError(f"FusedHashEncoding needs contiguous CPU points (N, 3) and table "
+                             f"({int(layout.offset[-1])}, F) of one dtype in {KERNEL_DTYPES}, got points "
+                             f"{tuple(points.shape)} {points.dtype} on {points.device} and table "
+                             f"{tuple(table.shape)} {table.dtype} on {table.device}")
+        n, features, num_levels = points.shape[0], table.shape[1], layout.resolution.numel()
+        levels = torch.empty(num_levels, n, features, dtype=table.dtype)
+        _call("forward", table.dtype, points, table, layout=layout, n=n, features=features, result=levels,
+              num_threads=_threads(n, num_levels))
+        ctx.save_for_backward(points, table)
+        ctx.layout = layout
+        # The kernel writes level-major so each level task streams through its own block.
+        return levels.transpose(0, 1).reshape(n, num_levels * features)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_features: torch.Tensor):
+        points, table = ctx.saved_tensors
+        layout: LevelLayout = ctx.layout
+        n, features, num_levels = points.shape[0], table.shape[1], layout.resolution.numel()
+        grad_features = grad_features.to(table.dtype).contiguous()
+        grad_points = grad_table = None
+        num_threads = _threads(n, num_levels)
+        if ctx.needs_input_grad[1]:
+            grad_table = torch.empty_like(table)  # the kernel zeroes it, level by level
+            _call("backward_table", table.dtype, points, grad_features, layout=layout, n=n, features=features,
+                  result=grad_table, num_threads=num_threads)
+        if ctx.needs_input_grad[0]:
+            partial = torch.zeros(num_threads, n, 3, dtype=table.dtype)
+            _call("backward_points", table.dtype, points, table, grad_features, layout=layout, n=n,
+                  features=features, result=partial, num_threads=num_threads)
+            grad_points = partial.sum(0)
+        return grad_points, grad_table, None
