@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import platform
 import random
 import resource
@@ -25,6 +24,7 @@ import torch
 from omegaconf import OmegaConf
 
 import nerfslam
+from nerfslam.atomic import atomic_write
 from nerfslam.config.registry import build
 from nerfslam.config.sweep import RunSpec, config_dict
 from nerfslam.engine.callbacks import Callback, RunState
@@ -33,13 +33,6 @@ from nerfslam.engine.trainer import Trainer
 from nerfslam.eval.protocols import Evaluator
 
 log = logging.getLogger("nerfslam")
-
-
-def atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary name and a rename: never a half file."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def seed_everything(seed: int) -> None:

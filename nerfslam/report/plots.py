@@ -19,7 +19,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from nerfslam.report.atomic import atomic_write
+from nerfslam.atomic import atomic_write
 from nerfslam.report.collect import RunResult
 
 # metrics.csv columns (written by nerfslam.engine.loggers): train-view and held-out PSNR / L1.

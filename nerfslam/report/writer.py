@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from nerfslam.report.atomic import atomic_write
+from nerfslam.atomic import atomic_write
 from nerfslam.report.collect import collect_runs
 from nerfslam.report.plots import write_convergence_plots
 from nerfslam.report.tables import build_tables, to_csv, to_latex, to_markdown

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from nerfslam.report import write_report
-from nerfslam.report.atomic import atomic_write
+from nerfslam.atomic import atomic_write
 from nerfslam.report.collect import collect_runs
 from nerfslam.report.plots import convergence_figure, mean_curve
 

@@ -128,7 +128,7 @@ def write_replica(
 ) -> int:
     """Write ``frames`` (each with depth and pose) into ``folder`` in the Replica layout, with
     ``cam_params.json``; returns the number of frames.  Wrap in
-    :func:`nerfslam.data.atomic.atomic_directory` for an all-or-nothing write."""
+    :func:`nerfslam.atomic.atomic_directory` for an all-or-nothing write."""
     folder = Path(folder)
     (folder / "results").mkdir(parents=True, exist_ok=True)
     rows = []

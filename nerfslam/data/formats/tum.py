@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import re
 from collections.abc import Iterable
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from nerfslam.atomic import atomic_write
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import register
 from nerfslam.data.checks import check_increasing, check_rigid
@@ -231,9 +231,7 @@ def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) ->
     quats[quats[:, 3] < 0] *= -1  # one sign for each rotation, so equal poses give equal files
     lines = ["# timestamp tx ty tz qx qy qz qw\n"]
     lines += [f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*p[:3, 3], *q)) + "\n" for t, p, q in zip(timestamps, c2w, quats)]
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("".join(lines))
-    os.replace(tmp, path)
+    atomic_write(path, "".join(lines))
 
 
 def write_tum(folder: Path, frames: Iterable[Frame], *, depth_scale: float = TUM_DEPTH_SCALE) -> int:

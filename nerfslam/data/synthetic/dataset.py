@@ -15,7 +15,7 @@ from pathlib import Path
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import register
-from nerfslam.data.atomic import file_lock
+from nerfslam.atomic import file_lock
 from nerfslam.data.errors import DataError
 from nerfslam.data.formats.replica import ReplicaConfig, ReplicaDataset
 from nerfslam.data.synthetic.generate import GENERATOR_VERSION, generate_scene, read_description, scene_description

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nerfslam.data.atomic import atomic_directory
+from nerfslam.atomic import atomic_directory
 from nerfslam.data.formats.replica import write_replica
 from nerfslam.data.synthetic.render import SceneRenderer
 from nerfslam.data.synthetic.scenes import FPS, Scene, build_scene

@@ -1,4 +1,5 @@
-"""Folders that appear complete or not at all: written under a temporary name, then renamed."""
+"""Writes that appear complete or not at all: a killed process never leaves a half-written file or
+folder under its final name (DESIGN.md section 4)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,26 @@ import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+
+def atomic_write(path: Path, data: str | bytes) -> Path:
+    """Write ``data`` to a temporary file beside ``path``, then rename it onto ``path``.
+
+    The rename (``os.replace``) is atomic on POSIX and Windows when both names are in one folder, so
+    readers see either the old file or the complete new one. Returns ``path``.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    payload = data.encode("utf-8") if isinstance(data, str) else data
+    try:
+        with open(tmp, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 @contextlib.contextmanager
