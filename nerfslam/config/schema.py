@@ -57,8 +57,13 @@ class LogConfig:
 
     tensorboard: bool = True
     """Write TensorBoard event files when tensorboard is installed."""
-    save_renders: bool = False
-    """Save the final evaluation renders as PNG under ``renders/``."""
+    snapshot_frames: list[int] = dataclasses.field(default_factory=list)
+    """Frames rendered from their ground-truth poses (Sim(3)-aligned into the map) into
+    ``renders/`` at each of ``snapshot_times_s`` and at the end of the run (the figures' views)."""
+    snapshot_times_s: list[float] = dataclasses.field(default_factory=list)
+    """Mapping times (seconds) at which ``snapshot_frames`` are rendered."""
+    save_keyframes: bool = False
+    """Save the tracker's last packet (window images, depths, variances, poses) as ``keyframes.npz``."""
     save_mapper: bool = True
     """Let the mapper write its artefacts (mesh, checkpoint) into the run folder."""
 

@@ -29,6 +29,7 @@ from nerfslam.config.registry import build
 from nerfslam.config.sweep import RunSpec, config_dict
 from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine.loggers import CSVLogger, ProgressBar, TensorBoardLogger, TextLog
+from nerfslam.engine.snapshots import Snapshots
 from nerfslam.engine.trainer import Trainer
 from nerfslam.eval.protocols import Evaluator
 
@@ -106,6 +107,9 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             callbacks.append(TensorBoardLogger())
         if cfg.trainer.progress and ProgressBar.wanted():
             callbacks.append(ProgressBar(cfg.trainer.max_steps))
+        if cfg.log.snapshot_frames or cfg.log.snapshot_times_s or cfg.log.save_keyframes:
+            callbacks.append(Snapshots(mapper, evaluator, cfg.log.snapshot_frames, cfg.log.snapshot_times_s,
+                                       cfg.log.save_keyframes))
         callbacks.extend(extra_callbacks)
         state = RunState(run_dir=run_dir, run_id=spec.run_id, label=spec.label, run_index=run_index, run_count=run_count)
         metrics = Trainer(cfg.trainer, callbacks).fit(state, sequence, tracker, mapper, evaluator)

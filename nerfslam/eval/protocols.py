@@ -94,6 +94,17 @@ class Evaluator:
         extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale)
         return sim3, extra
 
+    def ground_truth_pose_in_map(self, index: int, to_map: Sim3) -> torch.Tensor:
+        """Frame ``index``'s ground-truth camera-to-world ``(4, 4)`` moved into the map frame."""
+        return to_map.apply_poses(torch.from_numpy(self.sequence.ground_truth.poses[index])[None])[0].float()
+
+    def render_frame(self, mapper: Mapper, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Render frame ``index`` from its ground-truth pose brought into the map: ``rgb (H, W, 3)``
+        and z-depth in metres ``(H, W)`` (NaN where nothing was hit), at evaluation resolution."""
+        sim3, _ = self.alignment(*mapper.keyframe_poses())
+        render = mapper.render(self.ground_truth_pose_in_map(index, sim3.inverse()), self.intrinsics)
+        return render.rgb.clamp(0, 1).cpu().numpy(), (render.depth * sim3.scale).cpu().numpy()
+
     def evaluate(self, mapper: Mapper, final: bool = True) -> dict:
         """Metrics of ``mapper`` per protocol, plus ATE of its keyframes.
 
@@ -118,9 +129,7 @@ class Evaluator:
                 i for i in range(0, len(self.sequence), max(1, self.config.held_out_stride))
                 if i not in keyframes and np.isfinite(gt_poses[i]).all()
             ]
-            views["held_out"] = [
-                (i, to_map.apply_poses(torch.from_numpy(gt_poses[i])[None])[0].float()) for i in spread(candidates, count)
-            ]
+            views["held_out"] = [(i, self.ground_truth_pose_in_map(i, to_map)) for i in spread(candidates, count)]
         for protocol, pairs in views.items():
             if pairs:
                 result[protocol] = self._score(mapper, pairs, sim3.scale)

@@ -128,3 +128,19 @@ def test_time_budget_stops_mapping(experiment, tmp_path):
                                         "trainer.eval_every_steps=0"]).runs[0]
     results = json.loads((run(spec, tmp_path / "r") / "results.json").read_text())
     assert 0.2 <= results["timing"]["mapping_s"] < 1.0 and results["steps"] < 1000000
+
+
+def test_snapshots_render_chosen_frames_and_save_the_last_packet(experiment, tmp_path):
+    import numpy as np
+
+    spec = load_experiment(experiment, ["log.snapshot_frames=[4]", "log.snapshot_times_s=[0.0]",
+                                        "log.save_keyframes=true"]).runs[1]
+    run_dir = run(spec, tmp_path / "r")
+    names = sorted(p.name for p in (run_dir / "renders").iterdir())
+    assert names == ["final_frame00004.npz", "final_frame00004.png", "t00000s_frame00004.npz", "t00000s_frame00004.png"]
+    final = np.load(run_dir / "renders" / "final_frame00004.npz")
+    assert final["rgb"].shape == (12, 16, 3) and np.allclose(final["depth"], toy_components.WALL_Z)
+    packet = np.load(run_dir / "keyframes.npz")
+    assert packet["frame_ids"].tolist() == [0, 3, 6, 9] and packet["depths"].shape == (4, 12, 16)
+    with pytest.raises(ValueError, match="frame 99 is outside"):
+        run(load_experiment(experiment, ["log.snapshot_frames=[99]"]).runs[0], tmp_path / "bad")

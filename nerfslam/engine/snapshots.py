@@ -1,0 +1,64 @@
+"""Renders of chosen views during a run, and the tracker's last packet: what the figures show."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nerfslam.data.images import write_rgb
+from nerfslam.engine.callbacks import Callback, RunState
+from nerfslam.eval.protocols import Evaluator
+from nerfslam.mapping.base import Mapper
+from nerfslam.tracking.packet import KeyframePacket
+
+
+class Snapshots(Callback):
+    """Renders ``frames`` from their ground-truth poses at each mapping time of ``times_s`` and at
+    the end, as ``renders/<tag>_frame<i>.png`` (colour) and ``.npz`` (``rgb``, ``depth`` in metres),
+    with ``tag`` ``t060s`` or ``final``; with ``save_keyframes``, writes the tracker's last packet as
+    ``keyframes.npz`` (``frame_ids, poses, images, depths, depth_variances, intrinsics``).
+
+    Rendering happens between mapper steps, so it does not count as mapping time.
+    """
+
+    def __init__(self, mapper: Mapper, evaluator: Evaluator, frames: list[int], times_s: list[float],
+                 save_keyframes: bool):
+        self.mapper, self.evaluator = mapper, evaluator
+        self.frames = frames or ([len(evaluator.sequence) // 2] if times_s else [])
+        for index in self.frames:
+            if not 0 <= index < len(evaluator.sequence):
+                raise ValueError(f"log.snapshot_frames: frame {index} is outside the sequence of {len(evaluator.sequence)}")
+        self.pending = sorted(times_s)
+        self.save_keyframes = save_keyframes
+        self.packet: KeyframePacket | None = None
+
+    def _render(self, run_dir: Path, tag: str) -> None:
+        folder = run_dir / "renders"
+        folder.mkdir(exist_ok=True)
+        for index in self.frames:
+            rgb, depth = self.evaluator.render_frame(self.mapper, index)
+            write_rgb(folder / f"{tag}_frame{index:05d}.png", rgb)
+            np.savez_compressed(folder / f"{tag}_frame{index:05d}.npz", rgb=rgb.astype(np.float16), depth=depth)
+
+    def on_keyframe(self, state: RunState, packet: KeyframePacket) -> None:
+        self.packet = packet
+
+    def on_step_end(self, state: RunState, stats: dict[str, float]) -> None:
+        while self.pending and state.mapping_s >= self.pending[0]:
+            self._render(state.run_dir, f"t{self.pending.pop(0):05.0f}s")
+
+    def on_run_end(self, state: RunState) -> None:
+        if self.frames:
+            self._render(state.run_dir, "final")
+        if self.save_keyframes and self.packet is not None:
+            p = self.packet
+            none = np.zeros(0, np.float32)
+            np.savez_compressed(
+                state.run_dir / "keyframes.npz", frame_ids=p.frame_ids.numpy(), poses=p.poses.numpy(),
+                images=p.images.numpy().astype(np.float16),
+                depths=p.depths.numpy() if p.depths is not None else none,
+                depth_variances=p.depth_variances.numpy() if p.depth_variances is not None else none,
+                intrinsics=np.array([p.intrinsics.fx, p.intrinsics.fy, p.intrinsics.cx, p.intrinsics.cy,
+                                     p.intrinsics.width, p.intrinsics.height]),
+            )
