@@ -17,7 +17,8 @@ class Snapshots(Callback):
     """Renders ``frames`` from their ground-truth poses at each mapping time of ``times_s`` and at
     the end, as ``renders/<tag>_frame<i>.png`` (colour) and ``.npz`` (``rgb``, ``depth`` in metres),
     with ``tag`` ``t060s`` or ``final``; with ``save_keyframes``, writes the tracker's last packet as
-    ``keyframes.npz`` (``frame_ids, poses, images, depths, depth_variances, intrinsics``).
+    ``keyframes.npz`` (``frame_ids, poses, images, depths, depth_variances, intrinsics``) and renders
+    each of its keyframes from the mapper's (refined) pose as ``renders/final_keyframe<i>.npz``.
 
     Rendering happens between mapper steps, so it does not count as mapping time.
     """
@@ -62,3 +63,11 @@ class Snapshots(Callback):
                 intrinsics=np.array([p.intrinsics.fx, p.intrinsics.fy, p.intrinsics.cx, p.intrinsics.cy,
                                      p.intrinsics.width, p.intrinsics.height]),
             )
+            (state.run_dir / "renders").mkdir(exist_ok=True)
+            ids, poses = self.mapper.keyframe_poses()
+            pose_of = dict(zip(ids.tolist(), poses))
+            for index in p.frame_ids.tolist():
+                render = self.mapper.render(pose_of[index], p.intrinsics)
+                np.savez_compressed(state.run_dir / "renders" / f"final_keyframe{index:05d}.npz",
+                                    rgb=render.rgb.clamp(0, 1).cpu().numpy().astype(np.float16),
+                                    depth=render.depth.cpu().numpy())
