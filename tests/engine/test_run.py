@@ -136,7 +136,7 @@ def test_snapshots_render_chosen_frames_and_save_the_last_packet(experiment, tmp
     spec = load_experiment(experiment, ["log.snapshot_frames=[4]", "log.snapshot_times_s=[0.0]",
                                         "log.save_keyframes=true"]).runs[1]
     run_dir = run(spec, tmp_path / "r")
-    names = sorted(p.name for p in (run_dir / "renders").glob("*frame0*"))
+    names = sorted(p.name for p in (run_dir / "renders").glob("*_frame0*"))
     assert names == ["final_frame00004.npz", "final_frame00004.png", "t00000s_frame00004.npz", "t00000s_frame00004.png"]
     final = np.load(run_dir / "renders" / "final_frame00004.npz")
     assert final["rgb"].shape == (12, 16, 3) and np.allclose(final["depth"], toy_components.WALL_Z)
