@@ -146,3 +146,20 @@ def test_snapshots_render_chosen_frames_and_save_the_last_packet(experiment, tmp
     assert keyframe["rgb"].shape == (12, 16, 3) and np.allclose(keyframe["depth"], toy_components.WALL_Z)
     with pytest.raises(ValueError, match="frame 99 is outside"):
         run(load_experiment(experiment, ["log.snapshot_frames=[99]"]).runs[0], tmp_path / "bad")
+
+
+def test_submitit_local_executor_runs_the_same_function(experiment, tmp_path):
+    pytest.importorskip("submitit")
+    exp = load_experiment(experiment)
+    outcomes = run_experiment(exp, tmp_path / "out", launcher="submitit", cluster="local", echo=lambda *_: None)
+    assert [o.ok for o in outcomes] == [True, True]
+    for spec in exp.runs:
+        results = json.loads((tmp_path / "out" / "runs" / spec.run_id / "results.json").read_text())
+        assert results["config_hash"] == spec.config_hash
+
+
+def test_tensorboard_events_when_installed(experiment, tmp_path):
+    pytest.importorskip("tensorboard")
+    spec = load_experiment(experiment, ["log.tensorboard=true"]).runs[0]
+    run_dir = run(spec, tmp_path / "r")
+    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
