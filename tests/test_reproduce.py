@@ -1,0 +1,67 @@
+"""experiments/reproduce_paper.py: a tiny quick reproduction of one experiment, resumed without rerunning."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "reproduce_paper.py"
+
+
+@pytest.fixture(scope="module")
+def reproduce():
+    spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    yield module
+    del sys.modules[spec.name]
+
+
+def tiny_args(out, cache):
+    return ["--quick", "--only", "table_fusion", "--out", str(out), "--jobs", "0",
+            "--set", "dataset.frames=16", "--set", "dataset.width=64", "--set", "dataset.height=48",
+            "--set", "mapper.voxels=40", "--set", "eval.max_views=2", "--set", f"dataset.cache_dir={cache}"]
+
+
+def test_quick_reproduction_writes_tables_and_figures_and_resumes(reproduce, tmp_path, capsys):
+    out = tmp_path / "results"
+    assert reproduce.main(tiny_args(out, tmp_path / "cache")) == 0
+    printed = capsys.readouterr().out
+    assert "[1/1] table_fusion" in printed
+    # --quick keeps the first scene of the grid only
+    runs = sorted(p.name for p in (out / "table_fusion" / "runs").iterdir())
+    assert runs == ["sigma-fusion__scene-diorama", "tsdf-fusion__scene-diorama"]
+    for name in ("table.md", "table.tex", "table.csv", "convergence.png", "convergence.svg"):
+        assert (out / "table_fusion" / name).is_file(), name
+    # the figures table_fusion can feed are built, the others are skipped with a note naming their runs
+    figures = {p.name for p in (out / "figures").iterdir()}
+    assert figures == {"fig1_overview.png", "depth_calibration.png", "depth_calibration.svg", "depth_calibration.csv"}
+    assert "skipped fig5_pose_depth_ablation" in printed and "ablation_pose: 'gt pose + gt depth'" in printed
+    assert "skipped fig6_depth_weighting" in printed
+    results = out / "table_fusion" / "runs" / "tsdf-fusion__scene-diorama" / "results.json"
+    stamp = results.stat().st_mtime_ns
+
+    assert reproduce.main(tiny_args(out, tmp_path / "cache")) == 0
+    printed = capsys.readouterr().out
+    assert printed.count(": finished") == 2 and "running" not in printed
+    assert results.stat().st_mtime_ns == stamp
+
+
+def test_overrides_per_mode(reproduce):
+    ablation = next(e for e in reproduce.EXPERIMENTS if e.name == "ablation_depth")
+    full = reproduce.overrides_for(ablation, quick=False, extra=["seed=3"])
+    assert "log.snapshot_times_s=[120]" in full and full[-1] == "seed=3"
+    assert not any(o.startswith("dataset.") for o in full)
+    quick = reproduce.overrides_for(ablation, quick=True, extra=[])
+    assert "log.snapshot_times_s=[6]" in quick and "trainer.max_time_s=6" in quick and "dataset.frames=32" in quick
+
+
+def test_missing_config_and_unknown_name(reproduce, tmp_path, capsys, monkeypatch):
+    missing = reproduce.PaperExperiment("not_written_yet", "conf/not_written_yet.yaml", "nothing")
+    monkeypatch.setattr(reproduce, "EXPERIMENTS", (missing,))
+    assert reproduce.main(["--only", "not_written_yet", "--out", str(tmp_path), "--no-figures"]) == 0
+    assert "skipped: " in capsys.readouterr().out and not (tmp_path / "not_written_yet").exists()
+    assert reproduce.main(["--only", "table_synthetic_typo", "--out", str(tmp_path)]) == 2
+    assert "unknown experiment" in capsys.readouterr().err
