@@ -1,0 +1,2 @@
+# Unit variances: identity pose covariances, depth variance 1 (map units squared).
+name: none

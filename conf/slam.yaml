@@ -1,0 +1,13 @@
+# The full pipeline, once: dense monocular BA tracker (DIS flow, Schur-complement BA, marginal
+# covariances) feeding the NeRF mapper with covariance-weighted depth.  Point it at your data:
+#   nerfslam-exp conf/slam.yaml dataset=tum dataset.path=/data/rgbd_dataset_freiburg3_teddy
+inherit_from: base.yaml
+name: slam
+description: Dense BA tracker + NeRF mapper with weighted depth (the paper's pipeline)
+dataset: {name: synthetic, scene: diorama, frames: 200, width: 320, height: 240}
+tracker: {name: dense_ba}
+covariance: {name: marginal}
+mapper: {name: nerf, depth_loss: weighted, refine_poses: true}
+trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 1, eval_every_s: 20, eval_every_steps: 0}
+eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
+log: {tensorboard: true}

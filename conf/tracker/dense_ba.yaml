@@ -1,0 +1,30 @@
+# Dense monocular BA tracker (nerfslam.tracking.dense_ba.DenseBAConfig): DIS flow between keyframes,
+# dense BA over inverse depth at 1/ba_downsample resolution, marginal covariances from the
+# `covariance` component.
+name: dense_ba
+ba_downsample: 4        # BA grid = image / 4 (80x60 at 320x240)
+window: 8               # keyframes in the optimised window
+neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors
+keyframe_flow_px: 2.5   # new keyframe when the mean flow from the last one exceeds this (BA pixels)
+iterations: 4           # most LM iterations per new keyframe
+motion_iterations: 3    # most motion-only LM iterations initialising a new keyframe's pose
+init_iterations: 10     # LM iterations of the two-view start
+final_iterations: 8     # LM iterations of the last BA at the end of the sequence
+init_min_parallax_deg: 1.0
+init_max_flow_px: 12.0  # still not started this far from the first keyframe: restart from here
+init_top_fraction: 0.3  # essential matrix from the 30 % most confident flow vectors
+flow_noise_px: 0.25     # std of a confidence-1 flow vector (BA px): weights = confidence / 0.25^2
+ba:
+  huber_px: 1.0         # Huber threshold, BA pixels
+  depth_prior: 0.01     # weak prior on each inverse depth (caps unobserved variance at 100)
+  scale_prior: 1.0e+6   # weight pinning the monocular scale
+  lm_lambda: 1.0e-4
+  min_inverse_depth: 1.0e-3
+  max_inverse_depth: 100.0
+  tolerance: 1.0e-3     # stop once a step gains less than 0.1 % of the cost
+flow:
+  preset: medium        # DIS preset: ultrafast, fast, medium
+  finest_scale: -1      # -1 keeps the preset's
+  max_width: 320        # flow computed on images at most this wide
+  fb_sigma_px: 0.5
+  texture_tau: 0.12

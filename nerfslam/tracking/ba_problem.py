@@ -1,0 +1,392 @@
+"""Dense bundle adjustment over inverse-depth maps: residuals, Jacobians, and the LM loop.
+
+Keyframe ``i`` has a camera-to-world pose ``T_i = [R_i | t_i]`` and an inverse-depth map ``rho_i``
+at BA resolution.  Pixel ``x`` of ``i`` with ray ``f = K^-1 x`` is the homogeneous point
+``(f, rho)`` of camera ``i``; in camera ``j`` it is ``q = R_j^T (R_i f + rho (t_i - t_j))`` up to
+scale, and projects to ``pi(q) = (fx q_x / q_z + cx, fy q_y / q_z + cy)``.  An edge ``(i, j)``
+holds, per pixel of ``i``, a flow target in ``j`` and a confidence; the residual is
+``target - pi(q)``.
+
+Poses are perturbed on the left, ``T <- exp(xi) T`` (world-frame twists, as the packet's pose
+covariances), so with ``p_w = R_i f + rho t_i``::
+
+    dq/dxi_i = R_j^T [-[p_w]_x, rho I],   dq/dxi_j = -dq/dxi_i,   dq/drho = R_j^T (t_i - t_j)
+
+Gauge: poses marked fixed are left out of the system, and the monocular scale is pinned by a stiff
+prior on the distance between the first fixed pose and a free pose (the farthest established one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from nerfslam.geometry.camera import Intrinsics
+from nerfslam.geometry.lie import se3_exp
+from nerfslam.tracking.ba_solver import ArrowSystem, cholesky_with_jitter
+
+
+@dataclasses.dataclass
+class Edges:
+    """Flow constraints between keyframes of a window, ``n`` BA pixels per keyframe.
+
+    Attributes:
+        ii: ``(E,)`` int64 window index of the source keyframe (whose depths are observed).
+        jj: ``(E,)`` int64 window index of the target keyframe.
+        targets: ``(E, n, 2)`` pixel coordinates ``(u, v)`` in ``jj`` where each source pixel lands.
+        weights: ``(E, n)`` confidence of each target, ``>= 0``.
+    """
+
+    ii: torch.Tensor
+    jj: torch.Tensor
+    targets: torch.Tensor
+    weights: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.ii.shape[0])
+
+
+@dataclasses.dataclass
+class BAOptions:
+    """Robust kernel, priors and damping of :func:`bundle_adjust`."""
+
+    huber_px: float = 1.0
+    """Huber threshold on the residual norm, BA pixels."""
+    depth_prior: float = 1e-2
+    """Weight of a weak zero-residual prior on each inverse depth (DROID-SLAM's ``eta``): bounds the
+    variance of unobserved pixels at ``1 / depth_prior``."""
+    scale_prior: float = 1e6
+    """Weight of the prior pinning the monocular scale (distance between two window poses)."""
+    lm_lambda: float = 1e-4
+    """Initial Levenberg-Marquardt damping of the pose block (relative to its diagonal)."""
+    min_inverse_depth: float = 1e-3
+    """Inverse depths are clamped to ``[min_inverse_depth, max_inverse_depth]`` (map units^-1)."""
+    max_inverse_depth: float = 1e2
+    """Upper clamp of inverse depth."""
+    tolerance: float = 1e-3
+    """LM stops once an accepted step lowers the cost by less than this fraction."""
+
+
+@dataclasses.dataclass
+class Projection:
+    """Projections of ``S`` (edge, pixel) observations into their edges' target keyframes."""
+
+    uv: torch.Tensor
+    """``(S, 2)`` projected pixel coordinates."""
+    q: torch.Tensor
+    """``(S, 3)`` homogeneous point in the target camera."""
+    p_world: torch.Tensor
+    """``(S, 3)`` ``R_i f + rho t_i``."""
+    rho: torch.Tensor
+    """``(S,)`` inverse depth of the source pixel."""
+    valid: torch.Tensor
+    """``(S,)`` bool, the point lies in front of the target camera."""
+
+
+@dataclasses.dataclass
+class Observations:
+    """The (edge, pixel) pairs of :class:`Edges` with a positive weight, flattened: only these enter
+    the BA (a zero-weight target adds nothing to the cost or the normal equations).
+
+    Attributes:
+        edge: ``(S,)`` int64 edge index.
+        pixel: ``(S,)`` int64 pixel index in the source keyframe.
+        target: ``(S, 2)`` flow target.
+        weight: ``(S,)`` confidence.
+    """
+
+    edge: torch.Tensor
+    pixel: torch.Tensor
+    target: torch.Tensor
+    weight: torch.Tensor
+
+    @staticmethod
+    def of(edges: Edges, everything: bool = False) -> "Observations":
+        """The positive-weight observations of ``edges`` (all of them with ``everything``)."""
+        mask = torch.ones_like(edges.weights, dtype=torch.bool) if everything else edges.weights > 0
+        edge, pixel = torch.nonzero(mask, as_tuple=True)
+        return Observations(edge, pixel, edges.targets[edge, pixel], edges.weights[edge, pixel])
+
+
+def project_observations(
+    poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, obs: Observations, intr: Intrinsics
+) -> Projection:
+    """Project the source pixels of ``obs`` (poses ``(K, 4, 4)`` camera-to-world, ``inv_depth (K, n)``,
+    ``rays (n, 3)`` of the BA grid with intrinsics ``intr``)."""
+    poses = poses.to(inv_depth.dtype)
+    # One gather of each edge's (R_i, t_i, R_j) per observation.
+    per_edge = torch.cat([poses[edges.ii, :3, :].reshape(-1, 12), poses[edges.jj, :3, :3].reshape(-1, 9)], dim=1)
+    g = per_edge[obs.edge]
+    Ri, ti, Rj = g[:, :12].view(-1, 3, 4)[:, :, :3], g[:, :12].view(-1, 3, 4)[:, :, 3], g[:, 12:].view(-1, 3, 3)
+    rho = inv_depth[edges.ii[obs.edge], obs.pixel]
+    p_world = (Ri * rays[obs.pixel][:, None, :]).sum(-1) + rho[:, None] * ti
+    tj = poses[edges.jj, :3, 3][obs.edge]
+    q = (Rj * (p_world - rho[:, None] * tj)[:, :, None]).sum(1)  # R_j^T (p_w - rho t_j)
+    # q = rho * (point in camera j): its depth there is q_z / rho.
+    valid = q[:, 2] > 1e-2 * rho
+    z = torch.where(valid, q[:, 2], torch.ones_like(q[:, 2]))
+    uv = torch.stack([intr.fx * q[:, 0] / z + intr.cx, intr.fy * q[:, 1] / z + intr.cy], dim=-1)
+    return Projection(uv, q, p_world, rho, valid)
+
+
+def project(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics) -> torch.Tensor:
+    """Where every source pixel of ``edges`` projects: ``(E, n, 2)`` (e.g. to make exact flow targets)."""
+    obs = Observations.of(edges, everything=True)
+    return project_observations(poses, inv_depth, rays, edges, obs, intr).uv.view(len(edges), -1, 2)
+
+
+def _robust_weights(residual: torch.Tensor, obs: Observations, valid: torch.Tensor, huber: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """IRLS weights ``(S,)`` (confidence times Huber) and the robust cost of each residual."""
+    norm = residual.norm(dim=-1)
+    huber_w = torch.where(norm <= huber, torch.ones_like(norm), huber / norm.clamp_min(1e-12))
+    cost = torch.where(norm <= huber, 0.5 * norm**2, huber * (norm - 0.5 * huber))
+    conf = obs.weight * valid
+    return conf * huber_w, conf * cost
+
+
+@dataclasses.dataclass(frozen=True)
+class Gauge:
+    """Which window poses the BA holds fixed, and the scale prior.
+
+    Attributes:
+        fixed: ``(K,)`` bool, poses left out of the system.
+        scale_pair: ``(a, b)`` window indices whose distance is pinned, or None.
+        scale_distance: the distance the prior holds them at.
+    """
+
+    fixed: torch.Tensor
+    scale_pair: tuple[int, int] | None
+    scale_distance: float
+
+    def __post_init__(self) -> None:
+        if self.scale_pair is not None and not (bool(self.fixed[self.scale_pair[0]]) and not bool(self.fixed[self.scale_pair[1]])):
+            raise ValueError(f"Gauge: the scale prior needs a fixed first and a free second pose, got pair {self.scale_pair}")
+
+    @staticmethod
+    def first_fixed(poses: torch.Tensor, fixed: torch.Tensor, established: torch.Tensor | None = None) -> "Gauge":
+        """Pin the scale between the first fixed pose and the farthest free pose among
+        ``established (K,)`` (default: all), at their current distance; no scale prior when two or
+        more poses are fixed (``poses (K, 4, 4)``, ``fixed (K,)`` bool)."""
+        anchor = int(torch.nonzero(fixed)[0])
+        if int(fixed.sum()) > 1 or bool(fixed.all()):
+            return Gauge(fixed, None, 0.0)
+        candidates = ~fixed if established is None else ~fixed & established
+        if not bool(candidates.any()):
+            candidates = ~fixed
+        dist = (poses[:, :3, 3] - poses[anchor, :3, 3]).norm(dim=-1)
+        dist = torch.where(candidates, dist, torch.full_like(dist, -1.0))
+        far = int(dist.argmax())
+        return Gauge(fixed, (anchor, far), float(dist[far]))
+
+
+def free_index(fixed: torch.Tensor) -> torch.Tensor:
+    """``(K,)`` position of each pose among the free ones, ``-1`` for fixed poses."""
+    idx = torch.cumsum(~fixed, 0) - 1
+    return torch.where(fixed, torch.full_like(idx, -1), idx)
+
+
+def linearize(
+    poses: torch.Tensor,
+    inv_depth: torch.Tensor,
+    rays: torch.Tensor,
+    edges: Edges,
+    intr: Intrinsics,
+    gauge: Gauge,
+    options: BAOptions,
+) -> tuple[ArrowSystem, float]:
+    """Gauss-Newton normal equations at the current estimate, and the robust cost there.
+
+    Args:
+        poses: ``(K, 4, 4)`` camera-to-world.
+        inv_depth: ``(K, n)``.
+        rays: ``(n, 3)``.
+        edges: the flow constraints.
+        intr: intrinsics of the BA grid.
+        gauge: fixed poses and scale prior.
+        options: robust kernel and priors.
+
+    Returns:
+        The :class:`ArrowSystem` over the free poses and all depths, and the cost.
+    """
+    K, n = inv_depth.shape
+    device, dtype = inv_depth.device, inv_depth.dtype
+    acc = torch.float64  # the system is accumulated in float64 whatever the per-pixel precision
+    obs = Observations.of(edges)
+    proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
+    residual = obs.target.to(dtype) - proj.uv
+    w, cost = _robust_weights(residual, obs, proj.valid, options.huber_px)
+
+    # Rows of dpi/dq R_j^T, with c_k the columns of R_j: d_u = fx/z (c_0 - x/z c_2), d_v likewise.
+    x, y, z = proj.q.unbind(-1)
+    inv_z = 1.0 / torch.where(proj.valid, z, torch.ones_like(z))
+    Rj = poses[edges.jj, :3, :3].to(dtype).reshape(-1, 9)[obs.edge].view(-1, 3, 3)
+    c0, c1, c2 = Rj[:, :, 0], Rj[:, :, 1], Rj[:, :, 2]
+    d_u = (intr.fx * inv_z)[:, None] * (c0 - (x * inv_z)[:, None] * c2)
+    d_v = (intr.fy * inv_z)[:, None] * (c1 - (y * inv_z)[:, None] * c2)
+    D = torch.stack([d_u, d_v], dim=1)  # (S, 2, 3)
+    # With A = [[p_w]_x; rho I] (6 x 3), a residual row's pose Jacobian is A d = (p_w x d, rho d).
+    rho = proj.rho
+    p_w = proj.p_world[:, None, :].expand_as(D)
+    J_pose = torch.cat([torch.cross(p_w, D, dim=-1), rho[:, None, None] * D], dim=-1)  # (S, 2, 6)
+    dt = (poses[edges.ii, :3, 3] - poses[edges.jj, :3, 3]).to(dtype)[obs.edge]
+    J_depth = (D * dt[:, None, :]).sum(-1)  # (S, 2)
+
+    num_edges = len(edges)
+    # H per edge as one large batched product: observations scattered back into (E, 2n, 6).
+    weighted = torch.zeros(num_edges, n, 2, 6, dtype=dtype, device=device)
+    weighted[obs.edge, obs.pixel] = w.sqrt()[:, None, None] * J_pose
+    weighted = weighted.view(num_edges, 2 * n, 6)
+    H_edge = (weighted.transpose(1, 2) @ weighted).to(acc)  # (E, 6, 6)
+    # The depth-coupling and gradient terms need only sum_r w (J_depth_r or r_r) d_r per observation.
+    wJd = w[:, None] * J_depth
+    m_depth = (wJd[..., None] * D).sum(1)  # (S, 3)
+    m_res = ((w[:, None] * residual)[..., None] * D).sum(1)
+    E_obs = torch.cat([torch.cross(proj.p_world, m_depth, dim=-1), rho[:, None] * m_depth], dim=-1)  # (S, 6)
+    g_obs = torch.cat([torch.cross(proj.p_world, m_res, dim=-1), rho[:, None] * m_res], dim=-1)
+    g_edge = torch.zeros(num_edges, 6, dtype=dtype, device=device).index_add_(0, obs.edge, g_obs).to(acc)
+
+    src = edges.ii[obs.edge]
+    p = torch.zeros(K, n, dtype=dtype, device=device).index_put_((src, obs.pixel), (wJd * J_depth).sum(-1), accumulate=True)
+    p = options.depth_prior + p.to(acc)
+    g_depth = torch.zeros(K, n, dtype=dtype, device=device).index_put_((src, obs.pixel), (wJd * residual).sum(-1), accumulate=True)
+    g_depth = g_depth.to(acc)
+
+    free = free_index(gauge.fixed.to(device))
+    N = int((free >= 0).sum())
+    fi, fj = free[edges.ii], free[edges.jj]
+    C4 = torch.zeros(N, N, 6, 6, dtype=acc, device=device)
+    g_pose = torch.zeros(N, 6, dtype=acc, device=device)
+    for a, b, sign in ((fi, fi, 1.0), (fj, fj, 1.0), (fi, fj, -1.0), (fj, fi, -1.0)):
+        keep = (a >= 0) & (b >= 0)
+        C4.index_put_((a[keep], b[keep]), sign * H_edge[keep], accumulate=True)
+    for a, sign in ((fi, 1.0), (fj, -1.0)):
+        keep = a >= 0
+        g_pose.index_add_(0, a[keep], sign * g_edge[keep])
+
+    # E blocks: depth of i with pose i (+E_obs) and with pose j (-E_obs), merged per (depth, pose).
+    depth_kf, pose_kf = edges.ii.repeat(2), torch.cat([fi, fj])
+    keep = pose_kf >= 0
+    keys, inverse = torch.unique(depth_kf[keep] * max(N, 1) + pose_kf[keep], return_inverse=True)
+    block_of = torch.full((2 * num_edges,), -1, dtype=torch.int64, device=device)
+    block_of[keep] = inverse
+    blocks = torch.zeros(keys.numel(), n, 6, dtype=dtype, device=device)
+    for half, sign in ((block_of[:num_edges], 1.0), (block_of[num_edges:], -1.0)):
+        b = half[obs.edge]
+        use = b >= 0
+        blocks.index_put_((b[use], obs.pixel[use]), sign * E_obs[use], accumulate=True)
+    blocks = blocks.to(acc)
+
+    C = C4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
+    g_pose = g_pose.flatten()
+    total_cost = float(cost.sum())
+    if gauge.scale_pair is not None:
+        a, b = gauge.scale_pair
+        r_s, J_s = _scale_residual(poses, a, b, gauge.scale_distance)
+        fb = int(free[b])
+        sl = slice(6 * fb, 6 * fb + 6)
+        C[sl, sl] += options.scale_prior * torch.outer(J_s, J_s)
+        g_pose[sl] -= options.scale_prior * J_s * r_s
+        total_cost += 0.5 * options.scale_prior * float(r_s) ** 2
+    system = ArrowSystem(C, p, g_pose, g_depth, keys // max(N, 1), keys % max(N, 1), blocks)
+    return system, total_cost
+
+
+def _scale_residual(poses: torch.Tensor, a: int, b: int, distance: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``r = |t_b - t_a| - distance`` and its Jacobian ``(6,)`` in the left twist of pose ``b``
+    (``t_b <- t_b + omega x t_b + v``)."""
+    diff = poses[b, :3, 3] - poses[a, :3, 3]
+    norm = diff.norm().clamp_min(1e-12)
+    u = diff / norm
+    return norm - distance, torch.cat([torch.cross(poses[b, :3, 3], u, dim=0), u])
+
+
+def total_cost(
+    poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics, gauge: Gauge, options: BAOptions
+) -> float:
+    """The robust cost :func:`linearize` minimises, without the Jacobians."""
+    obs = Observations.of(edges)
+    proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
+    _, cost = _robust_weights(obs.target.to(inv_depth.dtype) - proj.uv, obs, proj.valid, options.huber_px)
+    value = float(cost.sum())
+    if gauge.scale_pair is not None:
+        r_s, _ = _scale_residual(poses, *gauge.scale_pair, gauge.scale_distance)
+        value += 0.5 * options.scale_prior * float(r_s) ** 2
+    return value
+
+
+def retract(poses: torch.Tensor, inv_depth: torch.Tensor, fixed: torch.Tensor, dx_pose: torch.Tensor,
+            dx_depth: torch.Tensor | None, options: BAOptions) -> tuple[torch.Tensor, torch.Tensor]:
+    """Apply a step: ``T_i <- exp(dx_i) T_i`` for free poses, ``rho <- clamp(rho + dx)`` (each keeps
+    its dtype)."""
+    new_poses = poses.clone()
+    free = torch.nonzero(~fixed).flatten()
+    new_poses[free] = se3_exp(dx_pose.to(poses.dtype)) @ poses[free]
+    new_depth = inv_depth if dx_depth is None else (inv_depth + dx_depth.to(inv_depth.dtype)).clamp(options.min_inverse_depth, options.max_inverse_depth)
+    return new_poses, new_depth
+
+
+@dataclasses.dataclass
+class BAResult:
+    """State after :func:`bundle_adjust`, and the system linearised there (for the covariances)."""
+
+    poses: torch.Tensor
+    """``(K, 4, 4)``."""
+    inv_depth: torch.Tensor
+    """``(K, n)``."""
+    system: ArrowSystem
+    """Linearised at the returned state."""
+    costs: list[float]
+    """Cost before the first and after every accepted iteration."""
+
+
+def bundle_adjust(
+    poses: torch.Tensor,
+    inv_depth: torch.Tensor,
+    rays: torch.Tensor,
+    edges: Edges,
+    intr: Intrinsics,
+    gauge: Gauge,
+    options: BAOptions,
+    iterations: int,
+    poses_only: bool = False,
+) -> BAResult:
+    """Levenberg-Marquardt on the window: each step solves the damped Schur complement by Cholesky
+    and back-substitutes the depths; a step that raises the cost is rejected and the damping grows;
+    it stops after ``iterations`` steps or once a step gains less than ``options.tolerance``.
+
+    Args:
+        poses: ``(K, 4, 4)`` camera-to-world initial estimate.
+        inv_depth: ``(K, n)`` initial inverse depths.
+        rays: ``(n, 3)`` rays of the BA grid.
+        edges: flow constraints.
+        intr: BA-grid intrinsics.
+        gauge: fixed poses and scale prior.
+        options: kernel, priors, damping.
+        iterations: most LM iterations.
+        poses_only: keep the depths fixed (motion-only BA, used to initialise a new keyframe).
+    """
+    lam = options.lm_lambda
+    fixed = gauge.fixed.to(poses.device)
+    system, cost = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+    costs = [cost]
+    for _ in range(iterations):
+        if poses_only:
+            C = system.C + torch.diag(lam * system.C.diagonal() + lam * 1e-4)
+            dx_pose = torch.cholesky_solve(system.g_pose[:, None], cholesky_with_jitter(C))[:, 0].view(-1, 6)
+            dx_depth = None
+        else:
+            dx_pose, dx_depth = system.solve(pose_damping=lam)
+        new_poses, new_depth = retract(poses, inv_depth, fixed, dx_pose, dx_depth, options)
+        new_cost = total_cost(new_poses, new_depth, rays, edges, intr, gauge, options)
+        if new_cost <= cost:
+            converged = cost - new_cost < options.tolerance * cost
+            poses, inv_depth = new_poses, new_depth
+            lam = max(lam / 3.0, 1e-7)
+            system, cost = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+            costs.append(cost)
+            if converged:
+                break
+        else:
+            lam *= 4.0
+    return BAResult(poses, inv_depth, system, costs)

@@ -1,0 +1,339 @@
+"""The dense monocular tracker: flow between keyframes, dense BA over the window, marginal covariances.
+
+Per frame, the flow from the last keyframe decides whether the frame becomes a keyframe (mean flow
+above ``keyframe_flow_px`` BA pixels).  The first two keyframes are initialised from the essential
+matrix of their flow, with the scale set so that the first keyframe's median depth is 1; each later
+keyframe starts at the previous keyframe's pose, refined by motion-only BA against the window's
+depths, with its depths propagated from the previous keyframe through the flow.  Then the window
+(at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors)
+is bundle-adjusted with the first keyframe fixed and the scale pinned (see
+:mod:`nerfslam.tracking.ba_problem`), and a packet with the window's poses, depths and covariances
+goes out.  The tracker never reads ground truth.
+
+Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow noise model in BA
+pixels), so the covariances are in map units.  Packet depths are ``1 / rho`` upsampled to the image
+(:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits at a clamp
+bound was never measured and is sent as depth 0 (invalid) with variance 0.  The first keyframe of
+the window is the gauge: its pose covariance is zero.
+
+Per-pixel terms are float32 and the normal equations float64.  The work is many small tensor
+operations: on a busy machine, run with ``torch.set_num_threads(1)`` (run config ``threads: 1``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import torch
+
+from nerfslam.config.registry import ComponentConfig, register
+from nerfslam.data.types import Frame
+from nerfslam.geometry.camera import Intrinsics
+from nerfslam.geometry.lie import se3_inverse
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust
+from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
+from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
+from nerfslam.tracking.packet import KeyframePacket
+
+
+@dataclasses.dataclass
+class DenseBAConfig(ComponentConfig):
+    """Dense bundle-adjustment tracker (paper Sec. 3.1 with a classical flow frontend)."""
+
+    name: str = "dense_ba"
+    """Registered name."""
+    ba_downsample: int = 4
+    """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms)."""
+    window: int = 8
+    """Keyframes in the optimised window (the oldest is dropped beyond this)."""
+    neighbors: int = 2
+    """Each new keyframe gets flow edges, both ways, to this many preceding keyframes."""
+    keyframe_flow_px: float = 2.5
+    """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this (BA pixels)."""
+    iterations: int = 4
+    """LM iterations of the window BA per new keyframe."""
+    motion_iterations: int = 3
+    """LM iterations of the motion-only BA that initialises a new keyframe's pose."""
+    init_iterations: int = 10
+    """LM iterations of the BA of the first two keyframes."""
+    final_iterations: int = 8
+    """LM iterations of the last window BA when the sequence ends."""
+    init_min_parallax_deg: float = 1.0
+    """The first two keyframes need this median parallax (after removing rotation) to initialise."""
+    init_max_flow_px: float = 12.0
+    """While not initialised, a frame this far (mean flow, BA pixels) from the first keyframe
+    replaces it as the reference when the two-view start still fails."""
+    init_top_fraction: float = 0.3
+    """The essential matrix is estimated from this fraction of pixels with the most confident flow."""
+    flow_noise_px: float = 0.25
+    """Standard deviation (BA pixels) of a flow vector of confidence 1: BA weights are
+    ``confidence / flow_noise_px^2``, so the covariances come out in map units."""
+    ba: BAOptions = dataclasses.field(default_factory=BAOptions)
+    """Robust kernel, priors and damping of the BA."""
+    flow: FlowConfig = dataclasses.field(default_factory=FlowConfig)
+    """The DIS flow frontend."""
+
+    def __post_init__(self) -> None:
+        if self.ba_downsample < 1 or self.window < 2 or self.neighbors < 1:
+            raise ValueError(
+                f"tracker: ba_downsample >= 1, window >= 2 and neighbors >= 1 are required "
+                f"(got {self.ba_downsample}, {self.window}, {self.neighbors})"
+            )
+
+
+@dataclasses.dataclass
+class _Keyframe:
+    frame_id: int
+    image: torch.Tensor  # (H, W, 3) float32 CPU
+    flow_image: FlowImage
+
+
+@register("tracker", "dense_ba", DenseBAConfig)
+class DenseBATracker:
+    """Monocular dense-BA tracker emitting a :class:`KeyframePacket` on every new keyframe."""
+
+    def __init__(
+        self,
+        config: DenseBAConfig,
+        intrinsics: Intrinsics,
+        covariance: CovarianceEstimator | None = None,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        **_: object,
+    ) -> None:
+        self.config = config
+        cv2.setRNGSeed(seed)  # the essential-matrix RANSAC draws from OpenCV's generator
+        self.intrinsics = intrinsics
+        self.covariance = covariance if covariance is not None else MarginalCovariance(MarginalConfig())
+        self.device = torch.device(device)
+        w = max(8, intrinsics.width // config.ba_downsample)
+        h = max(8, intrinsics.height // config.ba_downsample)
+        self.ba_intrinsics = intrinsics.scaled(w, h)
+        self.flow = DISFlow(config.flow, w, h)
+        # Per-pixel BA terms in float32 (half the memory traffic); poses and the normal equations in float64.
+        self.rays = self.ba_intrinsics.rays(device=self.device, dtype=torch.float32).reshape(-1, 3)
+        grid_v, grid_u = np.mgrid[0:h, 0:w].astype(np.float32)
+        self._grid = np.stack([grid_u, grid_v], axis=-1)  # (h, w, 2)
+        self.keyframes: list[_Keyframe] = []
+        self.poses = torch.zeros(0, 4, 4, dtype=torch.float64, device=self.device)
+        self.inv_depth = torch.zeros(0, h * w, dtype=torch.float32, device=self.device)
+        self.edges: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        self.initialized = False
+        self._fresh = False  # the newest keyframe has not been through a window BA yet
+        self._history: dict[int, torch.Tensor] = {}
+
+    # ------------------------------------------------------------------ public API
+    def track(self, frame: Frame) -> KeyframePacket | None:
+        """Process one frame (image and intrinsics only); the window's packet when it is a keyframe."""
+        if frame.intrinsics != self.intrinsics:
+            raise ValueError(f"frame {frame.index}: intrinsics {frame.intrinsics} differ from the tracker's {self.intrinsics}")
+        if frame.rgb.shape != (self.intrinsics.height, self.intrinsics.width, 3):
+            raise ValueError(f"frame {frame.index}: rgb has shape {frame.rgb.shape}, expected "
+                             f"{(self.intrinsics.height, self.intrinsics.width, 3)}")
+        flow_image = self.flow.prepare(frame.rgb)
+        keyframe = _Keyframe(frame.index, torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)), flow_image)
+        if not self.keyframes:
+            self.keyframes.append(keyframe)
+            self.poses = torch.eye(4, dtype=torch.float64, device=self.device)[None]
+            self.inv_depth = torch.ones(1, self.rays.shape[0], dtype=torch.float32, device=self.device)
+            return None
+        motion = np.linalg.norm(self.flow.forward(self.keyframes[-1].flow_image, flow_image), axis=-1).mean()
+        if motion <= self.config.keyframe_flow_px:
+            return None
+        if not self.initialized:
+            packet = self._initialize(keyframe)
+            if packet is None and motion > self.config.init_max_flow_px:
+                # Too far from the first frame for a reliable flow: start over from this frame.
+                self.keyframes[0] = keyframe
+            return packet
+        self._add_keyframe(keyframe)
+        return self._adjust(self.config.iterations, frame.index)
+
+    def finish(self) -> KeyframePacket | None:
+        """A last, longer BA of the window and its packet (None if tracking never started)."""
+        if not self.initialized:
+            return None
+        return self._adjust(self.config.final_iterations, self.keyframes[-1].frame_id)
+
+    def trajectory(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every keyframe so far: ``(frame_ids (K,), poses (K, 4, 4))`` float32, the window's current
+        estimates and the last estimates of keyframes that left it."""
+        history = dict(self._history)
+        if self.initialized:
+            history.update(self._window_poses())
+        ids = sorted(history)
+        if not ids:
+            return torch.zeros(0, dtype=torch.int64), torch.zeros(0, 4, 4)
+        return torch.tensor(ids, dtype=torch.int64), torch.stack([history[i] for i in ids]).float()
+
+    # ------------------------------------------------------------------ keyframes and edges
+    def _window_poses(self) -> dict[int, torch.Tensor]:
+        """Frame id -> current ``(4, 4)`` float64 CPU pose of each window keyframe."""
+        return {kf.frame_id: pose for kf, pose in zip(self.keyframes, self.poses.cpu())}
+
+    def _store_pair(self, a: int, b: int, pair: FlowPair) -> None:
+        """Edges ``a -> b`` and ``b -> a`` from a flow pair (targets in BA pixels)."""
+        for src, dst, flow, conf in ((a, b, pair.flow_ab, pair.conf_ab), (b, a, pair.flow_ba, pair.conf_ba)):
+            targets = torch.from_numpy((self._grid + flow).reshape(-1, 2)).to(self.device)
+            weights = torch.from_numpy(conf.reshape(-1) / self.config.flow_noise_px**2).to(self.device)
+            self.edges[(src, dst)] = (targets, weights)
+
+    def _window_edges(self, keep=lambda src, dst: True) -> Edges:
+        """The stored edges between window keyframes (``keep(src, dst)`` on window indices filters)."""
+        index = {kf.frame_id: k for k, kf in enumerate(self.keyframes)}
+        chosen = [(s, d) for (s, d) in self.edges if s in index and d in index and keep(index[s], index[d])]
+        return Edges(
+            torch.tensor([index[s] for s, _ in chosen], device=self.device, dtype=torch.int64),
+            torch.tensor([index[d] for _, d in chosen], device=self.device, dtype=torch.int64),
+            torch.stack([self.edges[e][0] for e in chosen]),
+            torch.stack([self.edges[e][1] for e in chosen]),
+        )
+
+    def _initialize(self, keyframe: _Keyframe) -> KeyframePacket | None:
+        """Two-view start from the essential matrix; None (and keep waiting) without enough parallax."""
+        first = self.keyframes[0]
+        pair = self.flow.pair(first.flow_image, keyframe.flow_image)
+        pose = self._relative_pose_from_flow(pair)
+        if pose is None:
+            return None
+        R, t = pose
+        depth = self._triangulate(pair.flow_ab, R, t)
+        valid = np.isfinite(depth) & (depth > 0)
+        if valid.sum() < 0.1 * depth.size:
+            return None
+        median = float(np.median(depth[valid]))
+        inv_depth = np.where(valid, median / np.where(valid, depth, 1.0), 1.0)
+        world_to_cam = np.eye(4)
+        world_to_cam[:3, :3], world_to_cam[:3, 3] = R, t / median
+        self.keyframes.append(keyframe)
+        self.poses = torch.stack([self.poses[0], torch.from_numpy(np.linalg.inv(world_to_cam)).to(self.device)])
+        rho = torch.from_numpy(inv_depth.reshape(-1)).to(self.device, torch.float32)
+        self.inv_depth = rho.clamp(self.config.ba.min_inverse_depth, self.config.ba.max_inverse_depth).repeat(2, 1)
+        self._store_pair(first.frame_id, keyframe.frame_id, pair)
+        self.inv_depth[1] = self._propagate_depth(1, 0)
+        self.initialized = True
+        return self._adjust(self.config.init_iterations, keyframe.frame_id)
+
+    def _relative_pose_from_flow(self, pair: FlowPair) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(R, t)`` with ``x_b = R x_a + t`` (``|t| = 1``) from the flow, or None if ill-posed."""
+        conf = pair.conf_ab.reshape(-1)
+        pts_a = self._grid.reshape(-1, 2)
+        pts_b = pts_a + pair.flow_ab.reshape(-1, 2)
+        good = (conf > 0) & (conf >= np.quantile(conf, 1.0 - self.config.init_top_fraction))
+        if good.sum() < 50:
+            return None
+        K = self.ba_intrinsics.K
+        pts_a, pts_b = pts_a[good].astype(np.float64), pts_b[good].astype(np.float64)
+        E, mask = cv2.findEssentialMat(pts_a, pts_b, K, method=cv2.RANSAC, prob=0.999, threshold=0.5)
+        if E is None or E.shape[0] < 3:
+            return None
+        _, R, t, mask = cv2.recoverPose(E[:3], pts_a, pts_b, K, mask=mask)
+        inliers = mask.reshape(-1) > 0
+        if inliers.sum() < 50:
+            return None
+        K_inv = np.linalg.inv(K)
+        f_a = np.c_[pts_a[inliers], np.ones(inliers.sum())] @ K_inv.T @ R.T
+        f_b = np.c_[pts_b[inliers], np.ones(inliers.sum())] @ K_inv.T
+        cos = (f_a * f_b).sum(1) / (np.linalg.norm(f_a, axis=1) * np.linalg.norm(f_b, axis=1))
+        if np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))) < self.config.init_min_parallax_deg:
+            return None
+        return R, t.reshape(3)
+
+    def _triangulate(self, flow_ab: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Depth in ``a`` of every BA pixel from ``d_b f_b = d_a R f_a + t`` (least squares), ``(h, w)``;
+        NaN where it is behind either camera."""
+        K_inv = np.linalg.inv(self.ba_intrinsics.K)
+        pts_a = self._grid.reshape(-1, 2).astype(np.float64)
+        f_a = np.c_[pts_a, np.ones(len(pts_a))] @ K_inv.T @ R.T
+        f_b = np.c_[pts_a + flow_ab.reshape(-1, 2), np.ones(len(pts_a))] @ K_inv.T
+        # [-R f_a, f_b] (d_a, d_b)^T = t, solved by 2x2 normal equations.
+        a11, a12, a22 = (f_a * f_a).sum(1), -(f_a * f_b).sum(1), (f_b * f_b).sum(1)
+        b1, b2 = -(f_a @ t), f_b @ t
+        det = a11 * a22 - a12 * a12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_a = (a22 * b1 - a12 * b2) / det
+            d_b = (a11 * b2 - a12 * b1) / det
+        d_a[(d_a <= 0) | (d_b <= 0) | (det < 1e-12)] = np.nan
+        return d_a.reshape(self._grid.shape[:2])
+
+    def _propagate_depth(self, target: int, source: int) -> torch.Tensor:
+        """Inverse depth ``(n,)`` of window keyframe ``target``: each pixel follows the flow
+        ``target -> source``, reads the source's inverse depth there, and is moved into ``target``."""
+        targets, weights = self.edges[(self.keyframes[target].frame_id, self.keyframes[source].frame_id)]
+        intr = self.ba_intrinsics
+        grid = torch.stack([(targets[:, 0] + 0.5) / intr.width * 2 - 1, (targets[:, 1] + 0.5) / intr.height * 2 - 1], -1)
+        src_rho = torch.nn.functional.grid_sample(
+            self.inv_depth[source].view(1, 1, intr.height, intr.width), grid.view(1, 1, -1, 2),
+            mode="bilinear", padding_mode="border", align_corners=False,
+        ).view(-1)
+        rays = torch.stack([(targets[:, 0] - intr.cx) / intr.fx, (targets[:, 1] - intr.cy) / intr.fy, torch.ones_like(targets[:, 0])], -1)
+        relative = (se3_inverse(self.poses[target]) @ self.poses[source]).float()
+        z = rays @ relative[2, :3] + relative[2, 3] * src_rho  # rho_src * depth in target
+        valid = (z > 1e-3 * src_rho) & (weights > 0)
+        rho = torch.where(valid, src_rho / z.clamp_min(1e-12), torch.zeros_like(z))
+        fill = rho[valid].median() if bool(valid.any()) else self.inv_depth[source].median()
+        return torch.where(valid, rho, fill).clamp(self.config.ba.min_inverse_depth, self.config.ba.max_inverse_depth)
+
+    def _add_keyframe(self, keyframe: _Keyframe) -> None:
+        """Append a keyframe (flow edges, motion-only pose, propagated depth); drop the oldest beyond
+        the window."""
+        previous = self.keyframes[-self.config.neighbors :]
+        for other in previous:
+            self._store_pair(other.frame_id, keyframe.frame_id, self.flow.pair(other.flow_image, keyframe.flow_image))
+        self.keyframes.append(keyframe)
+        self.poses = torch.cat([self.poses, self.poses[-1:]])
+        self.inv_depth = torch.cat([self.inv_depth, self.inv_depth[-1:]])
+        new = len(self.keyframes) - 1
+        fixed = torch.ones(new + 1, dtype=torch.bool, device=self.device)
+        fixed[new] = False
+        result = bundle_adjust(
+            self.poses, self.inv_depth, self.rays, self._window_edges(lambda s, d: d == new),
+            self.ba_intrinsics, Gauge(fixed, None, 0.0), self.config.ba, self.config.motion_iterations, poses_only=True,
+        )
+        self.poses = result.poses
+        self.inv_depth[new] = self._propagate_depth(new, new - 1)
+        self._fresh = True
+        if len(self.keyframes) > self.config.window:
+            dropped = self.keyframes.pop(0)
+            self._history[dropped.frame_id] = self.poses[0].cpu()
+            self.poses, self.inv_depth = self.poses[1:], self.inv_depth[1:]
+            self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
+
+    # ------------------------------------------------------------------ BA and packets
+    def _adjust(self, iterations: int, timestamp: int) -> KeyframePacket:
+        """BA of the whole window (first keyframe fixed, scale pinned) and the packet it yields."""
+        fixed = torch.zeros(len(self.keyframes), dtype=torch.bool, device=self.device)
+        fixed[0] = True
+        # The scale is held by keyframes that earlier BAs refined, not by the one just added.
+        established = torch.ones_like(fixed)
+        if self._fresh:
+            established[-1] = False
+        self._fresh = False
+        result = bundle_adjust(
+            self.poses, self.inv_depth, self.rays, self._window_edges(), self.ba_intrinsics,
+            Gauge.first_fixed(self.poses, fixed, established), self.config.ba, iterations,
+        )
+        self.poses, self.inv_depth = result.poses, result.inv_depth
+        marginals = self.covariance(result.system, result.inv_depth)
+        pose_cov = torch.zeros(len(self.keyframes), 6, 6, dtype=torch.float64, device=self.device)
+        pose_cov[~fixed] = marginals.pose_covariances.to(pose_cov)
+        h, w = self.ba_intrinsics.height, self.ba_intrinsics.width
+        # A depth pinned at a clamp bound was not measured (nothing but the prior held it): invalid.
+        bounds = self.config.ba
+        measured = (result.inv_depth > bounds.min_inverse_depth * 1.001) & (result.inv_depth < bounds.max_inverse_depth * 0.999)
+        depth, variance = upsample_depth(
+            (1.0 / result.inv_depth).view(-1, h, w).float(), marginals.depth_variances.view(-1, h, w).float(),
+            self.intrinsics.height, self.intrinsics.width, valid=measured.view(-1, h, w),
+        )
+        return KeyframePacket(
+            frame_ids=torch.tensor([kf.frame_id for kf in self.keyframes], dtype=torch.int64),
+            poses=self.poses.float().cpu(),
+            pose_covariances=pose_cov.float().cpu(),
+            images=torch.stack([kf.image for kf in self.keyframes]),
+            depths=depth.float().cpu(),
+            depth_variances=variance.float().cpu(),
+            intrinsics=self.intrinsics,
+            timestamp=int(timestamp),
+        )

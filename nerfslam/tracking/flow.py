@@ -1,0 +1,171 @@
+"""Dense optical flow between keyframes, with per-pixel confidence, at the BA resolution.
+
+The classical stand-in for DROID-SLAM's learned flow: OpenCV's DIS estimator on grey images (at most
+``max_width`` wide), then area-averaged onto the BA grid.  Confidence is the product of
+
+- forward-backward consistency, ``exp(-|f_ab(x) + f_ba(x + f_ab(x))|^2 / (2 sigma^2))``: occluded or
+  mismatched pixels do not map back to where they came from;
+- local texture, ``g / (g + tau^2)`` with ``g`` the box-filtered squared gradient magnitude:
+  flow in untextured regions is interpolated by DIS, not measured;
+- a zero where the target leaves the image.
+
+Any object with the :class:`FlowEstimator` methods (e.g. a RAFT-style network) can replace it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+@dataclasses.dataclass
+class FlowConfig:
+    """The DIS flow frontend."""
+
+    preset: str = "medium"
+    """DIS preset: ``ultrafast``, ``fast`` or ``medium``."""
+    finest_scale: int = -1
+    """Finest pyramid level DIS refines (0 = full resolution); -1 keeps the preset's."""
+    max_width: int = 320
+    """Images wider than this are downscaled before the flow is computed."""
+    fb_sigma_px: float = 0.5
+    """Forward-backward error (flow-resolution pixels) at which the confidence falls to exp(-1/2)."""
+    texture_tau: float = 0.12
+    """Gradient magnitude (intensity per pixel, intensities in [0, 1]) at which the texture
+    confidence is one half."""
+
+    def __post_init__(self) -> None:
+        if self.preset not in _PRESETS:
+            raise ValueError(f"flow.preset: unknown DIS preset {self.preset!r}; choose from {', '.join(_PRESETS)}")
+        if self.max_width < 16:
+            raise ValueError(f"flow.max_width must be at least 16, got {self.max_width}")
+
+
+@dataclasses.dataclass
+class FlowImage:
+    """An image prepared once for every pair it takes part in.
+
+    Attributes:
+        gray: ``(h, w)`` uint8 at flow resolution.
+        texture: ``(h, w)`` float32 texture confidence in [0, 1].
+    """
+
+    gray: np.ndarray
+    texture: np.ndarray
+
+
+@dataclasses.dataclass
+class FlowPair:
+    """Flow both ways between keyframes ``a`` and ``b`` on the ``H x W`` BA grid.
+
+    Attributes:
+        flow_ab: ``(H, W, 2)`` float32 displacement ``(du, dv)`` of each pixel of ``a`` in BA pixels.
+        flow_ba: ``(H, W, 2)`` the same from ``b`` to ``a``.
+        conf_ab: ``(H, W)`` float32 confidence of ``flow_ab`` in [0, 1].
+        conf_ba: ``(H, W)`` confidence of ``flow_ba``.
+    """
+
+    flow_ab: np.ndarray
+    flow_ba: np.ndarray
+    conf_ab: np.ndarray
+    conf_ba: np.ndarray
+
+
+class FlowEstimator(Protocol):
+    """What the dense BA tracker needs from a flow frontend."""
+
+    def prepare(self, rgb: np.ndarray) -> FlowImage:
+        """``rgb (H_img, W_img, 3)`` float32 in [0, 1] -> an image ready for :meth:`pair`."""
+
+    def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
+        """Flow ``(H, W, 2)`` from ``a`` to ``b`` on the BA grid, no confidence (keyframe test)."""
+
+    def pair(self, a: FlowImage, b: FlowImage) -> FlowPair:
+        """Flow both ways with confidences on the BA grid."""
+
+
+def forward_backward_error(flow_ab: np.ndarray, flow_ba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``|f_ab(x) + f_ba(x + f_ab(x))|`` per pixel of ``a``, and whether ``x + f_ab(x)`` is inside.
+
+    Args:
+        flow_ab: ``(H, W, 2)`` flow from ``a`` to ``b``.
+        flow_ba: ``(H, W, 2)`` flow from ``b`` to ``a``.
+
+    Returns:
+        ``error (H, W)`` in pixels and ``inside (H, W)`` bool.
+    """
+    h, w = flow_ab.shape[:2]
+    grid_u, grid_v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    map_u = grid_u + flow_ab[..., 0]
+    map_v = grid_v + flow_ab[..., 1]
+    back = cv2.remap(flow_ba, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    inside = (map_u >= 0) & (map_u <= w - 1) & (map_v >= 0) & (map_v <= h - 1)
+    return np.linalg.norm(flow_ab + back, axis=-1), inside
+
+
+def texture_confidence(gray: np.ndarray, tau: float) -> np.ndarray:
+    """``g / (g + tau^2)`` with ``g`` the 5x5 box mean of the squared Sobel gradient of ``gray (H, W)``
+    uint8 (intensities scaled to [0, 1]); ``(H, W)`` float32."""
+    image = gray.astype(np.float32) / 255.0
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    energy = cv2.blur(gx * gx + gy * gy, (5, 5))
+    return energy / (energy + tau * tau)
+
+
+class DISFlow:
+    """OpenCV DIS optical flow resampled to a ``ba_width x ba_height`` grid (see module docstring)."""
+
+    def __init__(self, config: FlowConfig, ba_width: int, ba_height: int) -> None:
+        self.config = config
+        self.ba_size = (ba_width, ba_height)
+        self._dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
+        if config.finest_scale >= 0:
+            self._dis.setFinestScale(config.finest_scale)
+
+    def prepare(self, rgb: np.ndarray) -> FlowImage:
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"DISFlow.prepare: expected an (H, W, 3) image, got shape {rgb.shape}")
+        gray = cv2.cvtColor(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
+        h, w = gray.shape
+        if w > self.config.max_width:
+            size = (self.config.max_width, max(1, round(h * self.config.max_width / w)))
+            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+        return FlowImage(gray, texture_confidence(gray, self.config.texture_tau))
+
+    def _raw(self, a: FlowImage, b: FlowImage) -> np.ndarray:
+        return self._dis.calc(a.gray, b.gray, None)
+
+    def _to_ba(self, field: np.ndarray, vector: bool) -> np.ndarray:
+        """Area-average a flow-resolution ``field`` onto the BA grid (flow vectors also rescaled)."""
+        h, w = field.shape[:2]
+        out = cv2.resize(field, self.ba_size, interpolation=cv2.INTER_AREA)
+        if vector:
+            out = out * np.array([self.ba_size[0] / w, self.ba_size[1] / h], dtype=np.float32)
+        return out.astype(np.float32)
+
+    def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
+        return self._to_ba(self._raw(a, b), vector=True)
+
+    def pair(self, a: FlowImage, b: FlowImage) -> FlowPair:
+        flow_ab, flow_ba = self._raw(a, b), self._raw(b, a)
+        sigma2 = 2.0 * self.config.fb_sigma_px**2
+        confidences = []
+        for fwd, bwd, source in ((flow_ab, flow_ba, a), (flow_ba, flow_ab, b)):
+            error, inside = forward_backward_error(fwd, bwd)
+            confidences.append(np.exp(-(error**2) / sigma2) * source.texture * inside)
+        return FlowPair(
+            self._to_ba(flow_ab, vector=True),
+            self._to_ba(flow_ba, vector=True),
+            self._to_ba(confidences[0].astype(np.float32), vector=False),
+            self._to_ba(confidences[1].astype(np.float32), vector=False),
+        )

@@ -1,0 +1,199 @@
+"""Dense BA: Schur solve vs dense solve, convergence with exact flow, and the tracker end to end."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from nerfslam.config.registry import build, lookup
+from nerfslam.geometry.lie import se3_exp
+from nerfslam.tracking.ba_problem import BAOptions, Gauge, bundle_adjust, linearize
+from synthetic_ba import dense_hessian, make_problem, planes_sequence
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_thread():
+    """BA works on many small tensors: on a shared 2-core machine, intra-op threads only make it
+    wait for each other (measured 60x slower), so these tests run single-threaded."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_schur_solve_equals_dense_solve():
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=4, noise_px=0.5, seed=1)
+    fixed = torch.tensor([True, False, False, False])
+    system, _ = linearize(poses, inv_depth, rays, edges, intr, Gauge.first_fixed(poses, fixed), BAOptions())
+    H, g = dense_hessian(system)
+    dx = torch.linalg.solve(H, g)
+    dx_pose, dx_depth = system.solve()
+    d = system.C.shape[0]
+    assert torch.allclose(dx_pose.flatten(), dx[:d], rtol=1e-8, atol=1e-10)
+    assert torch.allclose(dx_depth.flatten(), dx[d:], rtol=1e-8, atol=1e-10)
+    # Damped: the same as the dense solve of the damped system.
+    lam, eta = 0.1, 0.5
+    H_damped = H.clone()
+    H_damped[:d, :d] += torch.diag(lam * H.diagonal()[:d] + lam * 1e-4)
+    H_damped[d:, d:] += eta * torch.eye(H.shape[0] - d, dtype=H.dtype)
+    dx = torch.linalg.solve(H_damped, g)
+    dx_pose, dx_depth = system.solve(pose_damping=lam, depth_damping=eta)
+    assert torch.allclose(torch.cat([dx_pose.flatten(), dx_depth.flatten()]), dx, rtol=1e-8, atol=1e-10)
+
+
+def test_gradient_is_minus_cost_derivative():
+    """``g`` is the negative gradient of the cost along each pose twist (finite differences)."""
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=3, noise_px=0.5, seed=2)
+    fixed = torch.tensor([True, False, False])
+    gauge = Gauge(fixed, None, 0.0)
+    options = BAOptions(huber_px=100.0)
+    system, _ = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+    eps = 1e-6
+
+    def cost_at(step: torch.Tensor) -> float:
+        moved = poses.clone()
+        moved[1] = se3_exp(step) @ poses[1]
+        return linearize(moved, inv_depth, rays, edges, intr, gauge, options)[1]
+
+    for k in range(6):
+        step = torch.zeros(6, dtype=torch.float64)
+        step[k] = eps
+        derivative = (cost_at(step) - cost_at(-step)) / (2 * eps)
+        assert derivative == pytest.approx(-float(system.g_pose[k]), rel=1e-5, abs=1e-8)
+
+
+def test_bundle_adjustment_recovers_poses_and_depths():
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=4, seed=3)
+    gen = torch.Generator().manual_seed(0)
+    start = poses.clone()
+    for k in range(1, 4):
+        start[k] = se3_exp(0.02 * torch.randn(6, generator=gen, dtype=torch.float64)) @ poses[k]
+    start_depth = inv_depth * (1 + 0.1 * torch.randn(inv_depth.shape, generator=gen, dtype=torch.float64))
+    fixed = torch.tensor([True, False, False, False])
+    # Gauge: the true first pose and the true distance to the last pin what a monocular BA cannot see.
+    gauge = Gauge(fixed, (0, 3), float((poses[3, :3, 3] - poses[0, :3, 3]).norm()))
+    result = bundle_adjust(start, start_depth, rays, edges, intr, gauge, BAOptions(), iterations=10)
+    assert result.costs[-1] < 1e-10 * result.costs[0]
+    assert torch.allclose(result.poses, poses, atol=1e-6)
+    observed = result.system.p > BAOptions().depth_prior  # pixels with a non-zero-weight target
+    assert float(observed.float().mean()) > 0.9
+    assert torch.allclose(result.inv_depth[observed], inv_depth[observed], atol=1e-6)
+    # An unobserved pixel is held by the prior alone: it keeps its start value.
+    assert torch.equal(result.inv_depth[~observed], start_depth[~observed])
+
+
+def test_motion_only_keeps_depths():
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=3, seed=4)
+    start = poses.clone()
+    start[2] = se3_exp(torch.tensor([0.01, -0.02, 0.0, 0.03, 0.0, -0.02], dtype=torch.float64)) @ poses[2]
+    fixed = torch.tensor([True, True, False])
+    result = bundle_adjust(start, inv_depth, rays, edges, intr, Gauge(fixed, None, 0.0), BAOptions(), 6, poses_only=True)
+    assert torch.equal(result.inv_depth, inv_depth)
+    assert torch.allclose(result.poses, poses, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------- the tracker
+class _Forbidden:
+    """Ground truth a real tracker must not touch: any attribute access fails the test."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"the dense BA tracker read ground_truth.{name}")
+
+
+@pytest.fixture(scope="module")
+def short_sequence():
+    """30 frames at 160x120 of a camera sliding in front of textured planes (about 2 s to render)."""
+    return planes_sequence(frames=30)
+
+
+@pytest.fixture(scope="module")
+def tracked(short_sequence):
+    intrinsics, frames = short_sequence
+    entry = lookup("tracker", "dense_ba")
+    config = entry.config_cls(window=4)
+    tracker = build("tracker", config, intrinsics=intrinsics, ground_truth=_Forbidden(), covariance=None, seed=0, device="cpu")
+    packets = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None]
+    return tracker, packets, tracker.finish()
+
+
+def test_tracker_packets_are_finite_and_shaped(short_sequence, tracked):
+    intrinsics, frames = short_sequence
+    tracker, packets, final = tracked
+    assert len(packets) >= 3 and final is not None
+    for packet in packets + [final]:
+        k = len(packet)
+        assert 2 <= k <= 4
+        assert packet.images.shape == (k, intrinsics.height, intrinsics.width, 3)
+        assert packet.depths.shape == packet.depth_variances.shape == (k, intrinsics.height, intrinsics.width)
+        for tensor in (packet.poses, packet.pose_covariances, packet.depths, packet.depth_variances):
+            assert tensor.dtype == torch.float32 and bool(torch.isfinite(tensor).all())
+        valid = packet.depths > 0  # 0 marks depths the BA did not measure
+        assert float(valid.float().mean()) > 0.9
+        assert bool((packet.depth_variances[valid] > 0).all())
+        # Gauge: the first keyframe of the window is fixed; the others have SPD covariances.
+        assert torch.equal(packet.pose_covariances[0], torch.zeros(6, 6))
+        cov = packet.pose_covariances[1:].double()
+        assert torch.allclose(cov, cov.transpose(1, 2), rtol=1e-4, atol=1e-12)
+        assert bool((torch.linalg.eigvalsh(cov) > 0).all())
+        assert bool((packet.frame_ids[1:] > packet.frame_ids[:-1]).all())
+        assert torch.equal(packet.images[-1], torch.from_numpy(frames[int(packet.frame_ids[-1])].rgb))
+    assert [int(p.timestamp) for p in packets] == sorted({int(p.frame_ids[-1]) for p in packets})
+
+
+def test_tracker_follows_the_camera(short_sequence, tracked):
+    """Keyframe positions match ground truth after Sim(3) alignment to 2 % of the path."""
+    from nerfslam.eval.metrics import ate_rmse, trajectory_length
+
+    _, frames = short_sequence
+    tracker, packets, _ = tracked
+    ids, poses = tracker.trajectory()
+    assert len(ids) > 4 and int(ids[0]) == 0  # keyframes that left the window stay in the trajectory
+    gt = torch.from_numpy(np.stack([frames[int(i)].c2w[:3, 3] for i in ids]))
+    rmse, _ = ate_rmse(poses[:, :3, 3], gt)
+    assert rmse < 0.02 * trajectory_length(gt)
+
+
+def test_tracker_rejects_other_intrinsics(short_sequence):
+    intrinsics, frames = short_sequence
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(), intrinsics=intrinsics.scaled(80, 60))
+    with pytest.raises(ValueError, match="frame 0"):
+        tracker.track(frames[0].observation())
+
+
+def test_yaml_config_is_the_defaults():
+    """conf/tracker/dense_ba.yaml documents the defaults: it must validate to the dataclass defaults."""
+    from pathlib import Path
+
+    from nerfslam.config.load import read_tree
+    from nerfslam.config.validate import build_dataclass
+
+    path = Path(__file__).parents[2] / "conf" / "tracker" / "dense_ba.yaml"
+    data, origins = read_tree(path)
+    config_cls = lookup("tracker", "dense_ba").config_cls
+    assert build_dataclass(config_cls, data, "tracker.", origins) == config_cls()
+
+
+def test_tracker_waits_without_motion(short_sequence):
+    """A camera that does not move makes no keyframe beyond the first and no packet."""
+    intrinsics, frames = short_sequence
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(), intrinsics=intrinsics)
+    still = frames[0].observation()
+    assert all(tracker.track(dataclasses.replace(still, index=i)) is None for i in range(4))
+    assert tracker.finish() is None
+    ids, poses = tracker.trajectory()
+    assert ids.shape == (0,) and poses.shape == (0, 4, 4)
+
+
+def test_tracker_is_deterministic(short_sequence):
+    """Same frames, same seed: the same trajectory, bit for bit."""
+    intrinsics, frames = short_sequence
+    config = lookup("tracker", "dense_ba").config_cls()
+    runs = []
+    for _ in range(2):
+        tracker = build("tracker", config, intrinsics=intrinsics, seed=3)
+        for frame in frames[:12]:
+            tracker.track(frame.observation())
+        runs.append(tracker.trajectory())
+    assert len(runs[0][0]) >= 2
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])

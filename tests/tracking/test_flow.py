@@ -1,0 +1,74 @@
+"""DIS flow frontend: displacement on the BA grid, confidence from consistency and texture."""
+
+import cv2
+import numpy as np
+import pytest
+
+from nerfslam.tracking.flow import DISFlow, FlowConfig, forward_backward_error, texture_confidence
+
+
+def textured(height: int, width: int, seed: int = 0, blur: int = 4) -> np.ndarray:
+    """Smooth random texture ``(H, W, 3)`` in [0, 1]: noise upsampled ``blur`` times (band-limited
+    so that flow is well defined)."""
+    rng = np.random.default_rng(seed)
+    noise = rng.random((height // blur, width // blur)).astype(np.float32)
+    image = cv2.resize(noise, (width, height), interpolation=cv2.INTER_CUBIC)
+    return np.repeat(np.clip(image, 0, 1)[..., None], 3, axis=2)
+
+
+def test_shift_recovered_on_ba_grid():
+    big = textured(160, 200)
+    a, b = big[20:140, 20:180], big[20:140, 16:176]  # b shows a moved 4 px to the right
+    flow = DISFlow(FlowConfig(), ba_width=40, ba_height=30)
+    pair = flow.pair(flow.prepare(a), flow.prepare(b))
+    assert pair.flow_ab.shape == (30, 40, 2) and pair.conf_ab.shape == (30, 40)
+    inner = (slice(4, -4), slice(4, -4))
+    # 4 px at full resolution is 1 px on the 1/4 grid.
+    assert np.median(pair.flow_ab[inner][..., 0]) == pytest.approx(1.0, abs=0.05)
+    assert np.median(pair.flow_ba[inner][..., 0]) == pytest.approx(-1.0, abs=0.05)
+    assert abs(np.median(pair.flow_ab[inner][..., 1])) < 0.05
+    assert np.median(pair.conf_ab[inner]) > 0.5
+    assert np.allclose(flow.forward(flow.prepare(a), flow.prepare(b)), pair.flow_ab)
+
+
+def test_confidence_drops_where_forward_backward_disagree():
+    """A patch moves 8 px over a static background: the background it covers in ``b`` has no
+    match, so its flow does not map back and its confidence falls."""
+    background, patch = textured(120, 160, seed=1, blur=2), textured(64, 48, seed=2, blur=2)
+    a, b = background.copy(), background.copy()
+    a[28:92, 48:96] = patch
+    b[28:92, 56:104] = patch
+    # A small texture threshold leaves the forward-backward term as what varies.
+    flow = DISFlow(FlowConfig(texture_tau=0.01), ba_width=40, ba_height=30)
+    pair = flow.pair(flow.prepare(a), flow.prepare(b))
+    assert pair.flow_ab[9:21, 14:22, 0].mean() == pytest.approx(2.0, abs=0.2)
+    occluded = pair.conf_ab[9:21, 24:26].mean()  # background x in [96, 104) of a
+    static = pair.conf_ab[:, :8].mean()
+    assert static > 0.8
+    assert occluded < 0.5 * static
+
+
+def test_forward_backward_error_of_consistent_and_inconsistent_flow():
+    h, w = 20, 30
+    fwd = np.zeros((h, w, 2), np.float32)
+    fwd[..., 0] = 2.0
+    bwd = np.zeros_like(fwd)
+    bwd[..., 0] = -2.0
+    error, inside = forward_backward_error(fwd, bwd)
+    assert np.allclose(error[inside], 0.0, atol=1e-5)
+    assert not inside[:, -2:].any() and inside[:, :-2].all()
+    bwd[5:10, 10:20, 1] = 3.0
+    error, _ = forward_backward_error(fwd, bwd)
+    assert np.allclose(error[5:10, 8:18], 3.0, atol=1e-5)
+
+
+def test_texture_confidence_zero_on_flat_and_high_on_texture():
+    flat = np.full((20, 20), 128, np.uint8)
+    assert np.allclose(texture_confidence(flat, 0.03), 0.0)
+    stripes = ((np.arange(20) // 2 % 2) * 255).astype(np.uint8)[None].repeat(20, 0)
+    assert texture_confidence(stripes, 0.03)[5:15, 5:15].min() > 0.9
+
+
+def test_bad_preset_is_rejected():
+    with pytest.raises(ValueError, match="preset"):
+        FlowConfig(preset="slowest")
