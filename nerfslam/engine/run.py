@@ -32,6 +32,7 @@ from nerfslam.engine.loggers import CSVLogger, ProgressBar, TensorBoardLogger, T
 from nerfslam.engine.snapshots import Snapshots
 from nerfslam.engine.trainer import Trainer
 from nerfslam.eval.protocols import Evaluator
+from nerfslam.eval.tracker_depth import TrackerDepthCollector, tracker_depth_metrics
 
 log = logging.getLogger("nerfslam")
 
@@ -102,7 +103,8 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         mapper = build("mapper", cfg.mapper, seed=cfg.seed, device=device, bounds=bounds)
         evaluator = Evaluator(sequence, cfg.eval, device)
 
-        callbacks: list[Callback] = [TextLog(), CSVLogger()]
+        depth_collector = TrackerDepthCollector()
+        callbacks: list[Callback] = [TextLog(), CSVLogger(), depth_collector]
         if cfg.log.tensorboard and TensorBoardLogger.available():
             callbacks.append(TensorBoardLogger())
         if cfg.trainer.progress and ProgressBar.wanted():
@@ -114,6 +116,10 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         state = RunState(run_dir=run_dir, run_id=spec.run_id, label=spec.label, run_index=run_index, run_count=run_count)
         metrics = Trainer(cfg.trainer, callbacks).fit(state, sequence, tracker, mapper, evaluator)
 
+        # The tracker's own trajectory and depths, before any refinement by the mapper.
+        tracker_sim3, tracker_alignment = evaluator.alignment(*tracker.trajectory())
+        metrics["tracker_ate_rmse_cm"] = tracker_alignment["ate_rmse_cm"]
+        metrics.update(tracker_depth_metrics(depth_collector.depths, sequence.ground_truth, tracker_sim3.scale))
         if cfg.log.save_mapper:
             mapper.save(run_dir)
         _write_trajectory(run_dir / "trajectory.txt", sequence, *mapper.keyframe_poses())

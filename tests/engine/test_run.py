@@ -163,3 +163,23 @@ def test_tensorboard_events_when_installed(experiment, tmp_path):
     spec = load_experiment(experiment, ["log.tensorboard=true"]).runs[0]
     run_dir = run(spec, tmp_path / "r")
     assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_tracker_depth_metrics_rank_sigma_against_error():
+    import numpy as np
+
+    from nerfslam.eval.tracker_depth import tracker_depth_metrics
+
+    rng = np.random.default_rng(0)
+    gt = np.full((40, 50), 2.0, np.float32)
+    sigma = rng.uniform(0.01, 0.3, gt.shape).astype(np.float32)
+    depth = gt + sigma * rng.standard_normal(gt.shape).astype(np.float32)
+    truth = type("GT", (), {"depth": lambda self, i: gt})()
+    # depths reported in half-metre map units: the scale must bring them back before comparing
+    calibrated = tracker_depth_metrics({0: (depth / 2, (sigma / 2) ** 2)}, truth, scale=2.0)
+    assert calibrated["depth_uncertainty"]["spearman"] > 0.4
+    assert calibrated["depth_uncertainty"]["error_below_median_sigma_cm"] < 0.5 * calibrated["depth_uncertainty"]["error_above_median_sigma_cm"]
+    assert calibrated["depth_error_cm"]["mean"] == pytest.approx(np.abs(depth - gt).mean() * 100, rel=1e-4)
+    shuffled = tracker_depth_metrics({0: (depth, rng.permutation(sigma.ravel()).reshape(gt.shape) ** 2)}, truth, 1.0)
+    assert abs(shuffled["depth_uncertainty"]["spearman"]) < 0.1
+    assert tracker_depth_metrics({0: (depth, np.zeros_like(depth))}, truth, 1.0) == {}
