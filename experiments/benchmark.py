@@ -150,11 +150,12 @@ def bench_hashgrid(args: argparse.Namespace) -> dict:
 
 
 MAPPER_VARIANTS = {
-    "fused_compiled": dict(hashgrid_implementation="fused", compile_mlps=True),
-    "fused_eager": dict(hashgrid_implementation="fused", compile_mlps=False),
-    "plain_eager": dict(hashgrid_implementation="plain", compile_mlps=False),
+    "fused": dict(hashgrid_implementation="fused"),
+    "fused_float32_mlp": dict(hashgrid_implementation="fused", mlp_precision="float32"),
+    "plain": dict(hashgrid_implementation="plain"),
 }
-"""Mapper configurations timed side by side (all bfloat16 MLPs, stratified samples, HASHGRID_CONFIG)."""
+"""Mapper configurations timed side by side (stratified samples, HASHGRID_CONFIG; bfloat16 MLPs
+unless named otherwise)."""
 
 
 def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, seed: int = 0):
@@ -193,13 +194,13 @@ def _mapper(variant: str, args: argparse.Namespace):
 def _mapper_memory(variant: str, args: argparse.Namespace) -> dict[str, float] | None:
     torch.set_num_threads(args.threads)
     mapper = _mapper(variant, args)
-    mapper.step()  # compile (when asked) before measuring
+    mapper.step()  # the first step allocates the optimiser state
     return first_call_memory(lambda: [mapper.step() for _ in range(3)])
 
 
 def bench_mapper(args: argparse.Namespace) -> dict:
     """Full NeRF mapper iterations/s (sampling, field, rendering, loss, backward, Adam) at
-    ``--mapper-rays`` x ``--mapper-samples``, fused hash grid (compiled / eager MLPs) vs plain."""
+    ``--mapper-rays`` x ``--mapper-samples``: fused hash grid vs plain, bfloat16 vs float32 MLPs."""
     variants = [v for v in MAPPER_VARIANTS if hashgrid_fused.load_kernel() is not None or v.startswith("plain")]
     mappers, first_step_s = {}, {}
     for variant in variants:
@@ -214,8 +215,8 @@ def bench_mapper(args: argparse.Namespace) -> dict:
         result[variant] = {"step_s": round(wall, 4), "step_cpu_s": round(cpu, 4), "iterations_per_s": round(1 / wall, 2),
                            "first_step_s": first_step_s[variant],
                            "memory": in_fresh_process(_mapper_memory, variant, args)}
-    if "fused_compiled" in result:
-        result["target"] = {"iterations_per_s_min": 6, "met": result["fused_compiled"]["iterations_per_s"] >= 6}
+    if "fused" in result:
+        result["target"] = {"iterations_per_s_min": 6, "met": result["fused"]["iterations_per_s"] >= 6}
     return result
 
 

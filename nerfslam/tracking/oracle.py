@@ -70,7 +70,11 @@ class OracleTrackerConfig(ComponentConfig):
     """Fraction of outliers whose reported variance includes their actual error; the others are
     reported with the ordinary inlier variance."""
     flow_threshold_px: float = 2.5
-    """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this (pixels)."""
+    """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this, in pixels
+    of the image downsampled by ``flow_downsample``."""
+    flow_downsample: float = 4.0
+    """Flow is measured at 1/this of the image resolution, as the dense BA tracker measures it on its
+    BA grid (``ba_downsample``; DROID-SLAM measures at 1/8), so both trackers keyframe alike."""
     window: int = 8
     """Keyframes in the active window, all sent in every packet."""
     seed: int | None = None
@@ -201,7 +205,7 @@ def _check_config(c: OracleTrackerConfig) -> None:
     for key in non_negative:
         if not getattr(c, key) >= 0:
             raise fail(key, "must be non-negative")
-    for key in ("gt_depth_std_m", "texture_gradient", "edge_jump", "flow_threshold_px"):
+    for key in ("gt_depth_std_m", "texture_gradient", "edge_jump", "flow_threshold_px", "flow_downsample"):
         if not getattr(c, key) > 0:
             raise fail(key, "must be positive")
     for key in ("outlier_fraction", "outlier_flagged_fraction"):
@@ -220,7 +224,7 @@ class OracleTracker:
     """Keyframes, poses and depths from ground truth, optionally perturbed (``tracker.name: oracle``).
 
     Keyframing as in the paper: the first frame, then each frame whose mean optical flow from the last
-    keyframe exceeds ``flow_threshold_px``; the flow is the one ground-truth geometry induces (the
+    keyframe exceeds ``flow_threshold_px`` (pixels at 1/``flow_downsample`` resolution); the flow is the one ground-truth geometry induces (the
     frame's ground-truth depth projected into the last keyframe through the ground-truth relative
     pose; the keyframe's depth projected into the frame when the frame has none).  Every keyframe
     emits a packet with the whole active window (the last ``window`` keyframes).  Estimates never
@@ -339,7 +343,7 @@ class OracleTracker:
                 f"oracle tracker: frame {index}: keyframing needs ground-truth depth of the frame or of keyframe {keyframe}, and neither has any"
             )
         flow, valid = induced_flow(torch.from_numpy(source_depth), intrinsics, torch.from_numpy(target_from_source))
-        return mean_flow_magnitude(flow, valid)
+        return mean_flow_magnitude(flow, valid) / self.config.flow_downsample
 
     def _make_keyframe(self, frame: Frame, gt_pose: np.ndarray, gt_depth: np.ndarray | None) -> Keyframe:
         c = self.config

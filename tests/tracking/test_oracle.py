@@ -52,7 +52,7 @@ def test_registered_under_oracle():
 
 
 def test_keyframes_follow_the_flow_threshold(room):
-    _, packets = _run(room)
+    _, packets = _run(room, flow_downsample=1.0)
     keyframes = [i for i, _ in packets]
     assert keyframes[0] == 0 and len(keyframes) > 8
     last = 0
@@ -60,8 +60,11 @@ def test_keyframes_follow_the_flow_threshold(room):
         flow = _mean_flow(room, i, last)
         assert (i in keyframes) == (flow > 2.5), (i, last, flow)
         last = i if i in keyframes else last
-    _, fewer = _run(room, flow_threshold_px=6.0)
+    _, fewer = _run(room, flow_threshold_px=6.0, flow_downsample=1.0)
     assert 1 < len(fewer) < len(keyframes)
+    # flow measured at half resolution is half as large: the same keyframes as twice the threshold
+    _, half_resolution = _run(room, flow_threshold_px=3.0, flow_downsample=2.0)
+    assert [i for i, _ in half_resolution] == [i for i, _ in fewer]
 
 
 def test_packets_hold_the_whole_window(room):
