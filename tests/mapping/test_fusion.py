@@ -38,7 +38,8 @@ def room() -> BoxRoom:
 
 
 def _packets(room: BoxRoom, depth: str, seed: int = 0) -> list[KeyframePacket]:
-    tracker = OracleTracker(OracleTrackerConfig(poses="gt", depth=depth), ground_truth=room, seed=seed)
+    # Full-resolution keyframing: the tiny room's short path then gives enough keyframes to cover it.
+    tracker = OracleTracker(OracleTrackerConfig(poses="gt", depth=depth, flow_downsample=1.0), ground_truth=room, seed=seed)
     return [p for p in (tracker.track(f.observation()) for f in room.frames()) if p is not None]
 
 
