@@ -1,0 +1,157 @@
+
+import numpy as np
+import pytest
+import torch
+
+from box_room import ROOM, BoxRoom
+from nerf_scene import perturb, room_packet
+from nerfslam.config.registry import lookup
+from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig, bounds_from_packet, pad_bounds
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+TINY = dict(
+    num_levels=6, log2_table_size=13, base_resolution=8, max_resolution=96, rays_per_batch=512,
+    samples_per_ray=32, render_chunk=500,
+)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return BoxRoom(frames=8, width=32, height=24)
+
+
+def _mapper(room, **kw):
+    return NeRFMapper(NeRFMapperConfig(**{**TINY, **kw}), seed=0, bounds=ROOM)
+
+
+def test_registered_as_nerf():
+    assert lookup("mapper", "nerf").component_cls is NeRFMapper
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "occupancy"])
+def test_training_reduces_the_loss_and_renders(room, sampler):
+    mapper = _mapper(room, sampler=sampler, depth_loss="raw", occupancy_warmup=16, occupancy_update_every=8,
+                     occupancy_step=0.06, occupancy_resolution=32, occupancy_max_samples=96)
+    mapper.add_packet(room_packet(room, range(0, 8, 2)))
+    losses = [mapper.step()["loss"] for _ in range(60)]
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])
+    render = mapper.render(torch.from_numpy(room.poses[2]).float(), room.intrinsics)
+    assert render.rgb.shape == (24, 32, 3) and render.depth.shape == (24, 32)
+    assert ((render.rgb >= 0) & (render.rgb <= 1)).all()
+    # After a short run the depth is already roughly right (the walls are 1-3.5 m away).
+    error = (render.depth - torch.from_numpy(room.depth(2))).abs()
+    assert torch.nanmedian(error) < 0.5
+    # Skipping the colour of samples lighter than min_sample_weight changes a pixel by at most
+    # samples x min_sample_weight.
+    mapper.config.min_sample_weight = 0.0
+    exact = mapper.render(torch.from_numpy(room.poses[2]).float(), room.intrinsics)
+    assert (exact.rgb - render.rgb).abs().max() <= 32 * 1e-4 + 1e-5
+    torch.testing.assert_close(exact.depth, render.depth, equal_nan=True)
+
+
+def test_depth_is_nan_where_nothing_is_hit(room):
+    mapper = _mapper(room)
+    mapper.add_packet(room_packet(room, [0]))
+    # Density e^-20 everywhere: an empty scene, nothing to terminate on.
+    with torch.no_grad():
+        mapper.field.density_mlp[-1].bias.fill_(-20.0)
+    render = mapper.render(torch.from_numpy(room.poses[0]).float(), room.intrinsics)
+    assert torch.isnan(render.depth).all() and (render.rgb < 1e-6).all()
+
+
+def test_resent_keyframes_overwrite_and_corrections_follow_the_prior(room):
+    mapper = _mapper(room, refine_poses=True, lr_pose=1e-2)
+    mapper.add_packet(room_packet(room, [0, 1]))
+    for _ in range(3):
+        mapper.step()
+    twists = mapper.poses.twists.detach().clone()
+    assert twists.abs().sum() > 0  # gradients reached the pose corrections
+    # Re-send keyframe 1 with a new image and a moved prior, keyframe 0 unchanged, and add keyframe 2.
+    moved = perturb(torch.from_numpy(room.poses[[1]]).float(), 0.01, 0.02)
+    resent = room_packet(room, [0, 1, 2], poses=torch.cat([torch.from_numpy(room.poses[[0]]).float(), moved, torch.from_numpy(room.poses[[2]]).float()]))
+    resent.images[1] = 0.25
+    mapper.add_packet(resent)
+    ids, poses = mapper.keyframe_poses()
+    assert ids.tolist() == [0, 1, 2] and len(mapper.keyframes) == 3
+    assert (mapper.keyframes.images[1] == 0.25).all()
+    torch.testing.assert_close(mapper.keyframes.poses[1], moved[0])
+    # Keyframe 0 keeps its correction, keyframe 1's is reset with its moved prior, keyframe 2 starts at 0.
+    torch.testing.assert_close(mapper.poses.twists[0].detach(), twists[0])
+    assert mapper.poses.twists[1:].abs().sum() == 0
+    torch.testing.assert_close(poses[1], moved[0])
+    mapper.step()
+    assert mapper.poses.twists[2].abs().sum() > 0
+
+
+def test_pose_corrections_stay_zero_without_refinement(room):
+    mapper = _mapper(room)
+    mapper.add_packet(room_packet(room, [0, 1]))
+    mapper.step()
+    assert mapper.poses.twists.abs().sum() == 0
+    torch.testing.assert_close(mapper.keyframe_poses()[1], torch.from_numpy(room.poses[[0, 1]]).float())
+
+
+def test_bounds_from_packet_enclose_the_scene(room):
+    packet = room_packet(room, [0, 3, 7])
+    bounds = bounds_from_packet(packet)
+    assert bounds.shape == (2, 3)
+    # The room is 4 x 2 x 4; seen from inside, the box reaches close to its walls.
+    centres = packet.poses[:, :3, 3].numpy()
+    assert (bounds[0] <= centres.min(0)).all() and (bounds[1] >= centres.max(0)).all()
+    assert (bounds[0] > ROOM[0] - 1.0).all() and (bounds[1] < ROOM[1] + 1.0).all()
+    assert (bounds[1] - bounds[0]).min() > 1.4
+    mapper = NeRFMapper(NeRFMapperConfig(**TINY, bounds_padding=0.1), seed=0, bounds=None)
+    mapper.add_packet(packet)
+    np.testing.assert_allclose(mapper.bounds, bounds + [-0.1 * (bounds[1] - bounds[0]), 0.1 * (bounds[1] - bounds[0])])
+    # Given bounds are padded the same way.
+    np.testing.assert_allclose(pad_bounds(ROOM, 0.05), [[-2.2, -1.1, -2.2], [2.2, 1.1, 2.2]])
+    given = NeRFMapper(NeRFMapperConfig(**TINY), seed=0, bounds=ROOM)
+    np.testing.assert_allclose(given.field.bounds.numpy(), pad_bounds(ROOM, 0.05), rtol=1e-6)
+
+
+def test_bad_configs_and_missing_inputs_raise(room):
+    mapper = _mapper(room)
+    with pytest.raises(RuntimeError, match="no keyframes"):
+        mapper.step()
+    with pytest.raises(ValueError, match="mapper.sampler"):
+        NeRFMapperConfig(sampler="grid")
+    with pytest.raises(ValueError, match="mapper.rays_per_batch"):
+        NeRFMapperConfig(rays_per_batch=0)
+    nodepth = room_packet(room, [0])
+    nodepth.depths = nodepth.depth_variances = None
+    with pytest.raises(ValueError, match="carries no depths"):
+        mapper.add_packet(nodepth)
+    blind = _mapper(room, depth_loss="none")
+    blind.add_packet(nodepth)
+    assert blind.step()["loss_depth"] == 0
+
+
+def test_save_writes_a_loadable_checkpoint(room, tmp_path):
+    mapper = _mapper(room, refine_poses=True)
+    mapper.add_packet(room_packet(room, [0, 1]))
+    mapper.step()
+    mapper.save(tmp_path)
+    checkpoint = torch.load(tmp_path / "nerf_mapper.ckpt", weights_only=False)
+    assert checkpoint["frame_ids"].tolist() == [0, 1] and checkpoint["pose_twists"].shape == (2, 6)
+    table = mapper.field.grid.table
+    torch.testing.assert_close(checkpoint["field"]["grid.table"].float(), table.detach(), atol=1e-3, rtol=1e-3)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_keyframe_store_keeps_every_keyframe_of_sliding_windows():
+    from nerfslam.mapping.nerf.keyframes import KeyframeStore
+
+    room = BoxRoom(frames=12, width=16, height=12)
+    store = KeyframeStore()
+    for k in range(12):  # windows of 4 keyframes, one new per packet, as a tracker sends them
+        store.add(room_packet(room, range(max(0, k - 3), k + 1)))
+    assert len(store) == 12 and store.frame_ids.tolist() == list(range(12))
+    for i in (0, 5, 11):
+        torch.testing.assert_close(store.images[i], torch.from_numpy(room.rgb(i)))
+        torch.testing.assert_close(store.poses[i], torch.from_numpy(room.poses[i]).float())
+    batch = store.sample(4000, torch.Generator().manual_seed(0))
+    assert set(batch.keyframe.tolist()) == set(range(12))
+    # Each sampled pixel carries its own keyframe's colour and depth.
+    k, d = batch.keyframe[0].item(), batch.depth[0].item()
+    assert d in torch.from_numpy(room.depth(k))
