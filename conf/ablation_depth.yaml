@@ -1,15 +1,14 @@
-# Paper Fig. 7: does the depth loss help, and does weighting it by the tracker's depth variance help
-# more?  Ground-truth poses from the oracle tracker with its noisy depth and per-pixel variances
-# (heteroscedastic noise plus gross outliers, some of them flagged by a large variance); the NeRF
-# mapper trains on every keyframe for 120 s of mapping time, evaluated every 20 s.  The three variants
-# differ only in mapper.depth_loss (depth-guided sampling stays off).  Expected ordering: weighted
-# depth has the Depth L1 of raw depth or better at a PSNR at least as high; no depth an L1 >= 1.5x
-# worse.  The dense-BA tracker issue switches the tracker to estimated poses and depths.
+# Paper Fig. 7: does the depth loss help, and does weighting it by the depth covariance help more?
+# The paper's setting: poses, depths and depth variances estimated by the dense BA tracker (marginal
+# covariances, Eq. 2); the NeRF mapper trains on every keyframe for 120 s of mapping time, evaluated
+# every 20 s.  The variants differ only in mapper.depth_loss (depth-guided sampling stays off).
+# The same sweep on ground-truth poses with the oracle's noisy depth: conf/ablation_depth_oracle.yaml.
 inherit_from: base.yaml
 name: ablation_depth
-description: NeRF mapping without depth, with raw depth and with covariance-weighted depth (paper Fig. 7)
+description: NeRF mapping without depth, with raw depth and with covariance-weighted depth from dense BA (paper Fig. 7)
 dataset: {name: synthetic, scene: diorama, frames: 200, width: 320, height: 240}
-tracker: {name: oracle, poses: gt, depth: noisy}
+tracker: {name: dense_ba}
+covariance: {name: marginal}
 mapper: {name: nerf, depth_guided: false, refine_poses: false}
 trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 20, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}

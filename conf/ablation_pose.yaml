@@ -1,7 +1,9 @@
 # Paper Fig. 5: what depth supervision and pose accuracy do to the map.  The oracle tracker gives
 # ground-truth or noisy keyframe poses (1 deg / 2 cm per axis) and exact depth or none; with noisy
 # poses the NeRF mapper refines them jointly with the field (mapper.refine_poses), so the keyframe
-# ATE after mapping should be below the tracker's.  Each run maps for 120 s.
+# ATE after mapping should be below the tracker's.  `ours` is the full pipeline: the dense BA
+# tracker's poses, depths and covariances with weighted depth and pose refinement.  Each run maps
+# for 120 s.
 inherit_from: base.yaml
 name: ablation_pose
 description: Ground-truth vs noisy poses, with and without ground-truth depth (paper Fig. 5)
@@ -17,3 +19,4 @@ sweep:
     gt pose + no depth: {tracker.poses: gt, tracker.depth: none, mapper.depth_loss: none}
     noisy pose + no depth: {tracker.poses: noisy, tracker.depth: none, mapper.depth_loss: none, mapper.refine_poses: true}
     noisy pose + gt depth: {tracker.poses: noisy, tracker.depth: gt, mapper.refine_poses: true}
+    ours: {tracker.name: dense_ba, covariance.name: marginal, mapper.refine_poses: true}

@@ -72,6 +72,10 @@ EXPERIMENTS = (
         "ablation_depth", "conf/ablation_depth.yaml",
         "Fig. 6 (raw vs weighted depth after 120 s) and Fig. 7 (convergence: no / raw / weighted depth)",
         overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig6_s}]"), quick=QUICK_NERF),
+    PaperExperiment(
+        "ablation_depth_oracle", "conf/ablation_depth_oracle.yaml",
+        "Fig. 7 on ground-truth poses with the oracle's noisy depth and variances (a controlled ablation)",
+        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig6_s}]"), quick=QUICK_NERF),
 )
 
 Source = tuple[str, str]
