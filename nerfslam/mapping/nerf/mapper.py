@@ -10,6 +10,7 @@ estimate then supersedes a correction that was learned relative to a pose that n
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from pathlib import Path
 from typing import Literal
@@ -39,6 +40,8 @@ from nerfslam.tracking.packet import KeyframePacket
 SAMPLERS = ("stratified", "occupancy")
 """Values of ``mapper.sampler``."""
 
+
+log = logging.getLogger(__name__)
 
 @dataclasses.dataclass
 class NeRFMapperConfig(ComponentConfig):
@@ -199,6 +202,7 @@ class NeRFMapper:
         self.field: RadianceField | None = None
         self.occupancy: OccupancyGrid | None = None
         self.iteration = 0
+        self.skipped_steps = 0
         self._bounds = None if bounds is None else pad_bounds(bounds, config.bounds_padding)
         if self._bounds is not None:
             self._build_field(self._bounds)
@@ -269,6 +273,13 @@ class NeRFMapper:
         loss = loss_rgb + c.depth_weight * loss_depth
         self.optimizer.zero_grad(set_to_none=True)
         self.pose_optimizer.zero_grad(set_to_none=True)
+        if not math.isfinite(loss.item()):
+            # One bad batch (e.g. an overflow under bfloat16 with a huge raw depth error) must not
+            # write NaN into every parameter: skip the update, as AMP's gradient scaler does, and say so.
+            self.skipped_steps += 1
+            log.warning("NeRF mapper: non-finite loss at iteration %d; update skipped (%d so far)",
+                        self.iteration, self.skipped_steps)
+            return {"loss": float("nan"), "skipped_steps": float(self.skipped_steps)}
         loss.backward()
         self.optimizer.step()
         if c.refine_poses:

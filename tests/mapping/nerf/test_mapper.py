@@ -155,3 +155,15 @@ def test_keyframe_store_keeps_every_keyframe_of_sliding_windows():
     # Each sampled pixel carries its own keyframe's colour and depth.
     k, d = batch.keyframe[0].item(), batch.depth[0].item()
     assert d in torch.from_numpy(room.depth(k))
+
+
+def test_a_non_finite_loss_skips_the_update_instead_of_poisoning_the_field(room, monkeypatch):
+    import nerfslam.mapping.nerf.mapper as mapper_module
+
+    mapper = _mapper(room)
+    mapper.add_packet(room_packet(room, [0, 1]))
+    before = [p.detach().clone() for p in mapper.field.parameters()]
+    monkeypatch.setattr(mapper_module, "rgb_loss", lambda pred, target: torch.tensor(float("nan")))
+    stats = mapper.step()
+    assert stats["skipped_steps"] == 1.0 and mapper.iteration == 0
+    assert all(torch.equal(a, b) for a, b in zip(before, mapper.field.parameters()))
