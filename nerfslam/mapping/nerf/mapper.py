@@ -267,8 +267,12 @@ class NeRFMapper:
         guide = (batch.depth, depth_std) if c.depth_guided else None
         out, samples_per_ray = self._render_rays(origins, directions, train=True, guide=guide)
         loss_rgb = rgb_loss(out.rgb, batch.rgb)
+        # A tracker depth beyond where its ray leaves the scene box is one the field cannot render
+        # (an outlier of a monocular tracker can be metres off); it is treated as invalid.
+        _, far = ray_box_intersection(origins.detach(), directions.detach(), self.field.bounds, c.near)
+        target_depth = torch.where(batch.depth <= far, batch.depth, torch.zeros_like(batch.depth))
         loss_depth = depth_loss(
-            out.depth, batch.depth, batch.variance, c.depth_loss, c.depth_variance_floor, c.depth_weights_normalized
+            out.depth, target_depth, batch.variance, c.depth_loss, c.depth_variance_floor, c.depth_weights_normalized
         )
         loss = loss_rgb + c.depth_weight * loss_depth
         self.optimizer.zero_grad(set_to_none=True)
