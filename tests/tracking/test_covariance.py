@@ -16,13 +16,7 @@ from nerfslam.tracking.covariance import (
 from synthetic_ba import dense_hessian, make_problem
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """Small dense algebra: intra-op threads only contend on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -12,14 +12,7 @@ from nerfslam.tracking.ba_problem import BAOptions, Gauge, bundle_adjust, linear
 from synthetic_ba import dense_hessian, make_problem, planes_sequence
 
 
-@pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """BA works on many small tensors: on a shared 2-core machine, intra-op threads only make it
-    wait for each other (measured 60x slower), so these tests run single-threaded."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_schur_solve_equals_dense_solve():

@@ -15,13 +15,7 @@ from nerfslam.geometry.lie import se3_log
 from nerfslam.tracking.oracle import DepthNoise, OracleTracker, OracleTrackerConfig, PoseNoise
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The tensors here are tiny: on a shared machine, extra intra-op threads only add waiting."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +55,7 @@ def test_keyframes_follow_the_flow_threshold(room):
         assert (i in keyframes) == (flow > 2.5), (i, last, flow)
         last = i if i in keyframes else last
     _, fewer = _run(room, flow_threshold_px=6.0, flow_downsample=1.0)
-    assert 1 < len(fewer) < len(keyframes)
+    assert len(keyframes) > len(fewer) > 1
     # flow measured at half resolution is half as large: the same keyframes as twice the threshold
     _, half_resolution = _run(room, flow_threshold_px=3.0, flow_downsample=2.0)
     assert [i for i, _ in half_resolution] == [i for i, _ in fewer]
