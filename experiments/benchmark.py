@@ -220,9 +220,41 @@ def bench_mapper(args: argparse.Namespace) -> dict:
     return result
 
 
+def bench_tracking(args: argparse.Namespace) -> dict:
+    """Dense BA tracker frames/s with ``conf/slam.yaml``'s dataset (the default synthetic scene at
+    320x240, ``--tracking-frames`` frames), tracker and covariances: flow, BA, covariances and packets
+    included, frame loading not; with the ATE it reached."""
+    from pathlib import Path
+
+    from nerfslam.config.registry import build
+    from nerfslam.config.sweep import load_experiment
+    from nerfslam.eval.metrics import ate_rmse
+
+    conf = Path(__file__).resolve().parents[1] / "conf" / "slam.yaml"
+    config = load_experiment(conf, [f"dataset.frames={args.tracking_frames}"]).runs[0].config
+    sequence = build("dataset", config.dataset)
+    tracker = build("tracker", config.tracker, intrinsics=sequence.intrinsics, ground_truth=None,
+                    covariance=build("covariance", config.covariance), seed=args.seed)
+    frames = [sequence[i] for i in range(len(sequence))]
+    start, packets = time.perf_counter(), 0
+    for frame in frames:
+        packets += tracker.track(frame) is not None
+    packets += tracker.finish() is not None
+    seconds = time.perf_counter() - start
+    frame_ids, poses = tracker.trajectory()
+    ground_truth = torch.from_numpy(sequence.ground_truth.poses[frame_ids.numpy()])
+    ate, _ = ate_rmse(poses[:, :3, 3].double(), ground_truth[:, :3, 3], align="sim3")
+    fps = len(frames) / seconds
+    return {"scene": sequence.name, "resolution": [sequence.intrinsics.width, sequence.intrinsics.height],
+            "frames": len(frames), "keyframes": len(frame_ids), "packets": packets, "seconds": round(seconds, 2),
+            "frames_per_s": round(fps, 2), "ate_rmse_cm": round(ate * 100, 2),
+            "target": {"frames_per_s_min": 5, "met": fps >= 5}}
+
+
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "hashgrid": bench_hashgrid,
     "mapper": bench_mapper,
+    "tracking": bench_tracking,
 }
 """Section name -> benchmark; each returns a JSON-serialisable dict."""
 
@@ -237,6 +269,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--hashgrid-points", type=int, default=2**17, help="points per hash-grid call")
     parser.add_argument("--mapper-rays", type=int, default=4096, help="rays per mapper step")
     parser.add_argument("--mapper-samples", type=int, default=48, help="stratified samples per ray")
+    parser.add_argument("--tracking-frames", type=int, default=200, help="synthetic frames the tracker runs on")
     return parser.parse_args(argv)
 
 

@@ -8,3 +8,5 @@ stop: -1
 stride: 1
 width: 0                # 0 = native (1200x680 for Replica); intrinsics scale with the resize
 height: 0
+root: ""                # or: a folder of scene folders (NICE-SLAM's Datasets/Replica) ...
+scene: ""               # ... and the scene under it (room0, office0, ...); then path is not used

@@ -3,7 +3,10 @@
 - ``train_views``: keyframes rendered from the mapper's (refined) poses, compared with the input
   image and the ground-truth depth (the paper's protocol; it flatters a method that overfits).
 - ``held_out``: frames that were not keyframes, rendered from their ground-truth poses brought into
-  the map frame by the Sim(3) that aligns the estimated keyframe trajectory to ground truth.
+  the map frame by the Sim(3) that aligns the estimated keyframe poses to ground truth, orientations
+  included (:func:`nerfslam.geometry.align.align_poses`; the ATE is still evo's Umeyama on the
+  centres alone, whose rotation a near-straight path leaves loose by degrees, which would misplace
+  every held-out render by pixels).
 
 Monocular scale: one global scale from that alignment converts rendered depth (map units) to
 metres; there is no per-image scale fit.  The evaluator reads ground truth only through the
@@ -21,7 +24,7 @@ import torch
 
 from nerfslam.config.schema import EvalConfig
 from nerfslam.eval.metrics import ate_rmse, depth_l1_cm, psnr, ssim, trajectory_length
-from nerfslam.geometry.align import Sim3
+from nerfslam.geometry.align import Sim3, align_poses
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.mapping.base import Mapper
 
@@ -77,20 +80,20 @@ class Evaluator:
         return self._views[index]
 
     def alignment(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> tuple[Sim3, dict[str, float]]:
-        """Sim(3) from the map frame to ground truth, from the keyframe camera centres.
-
-        Falls back to the identity (and says so) when the keyframes are too few or collinear, which
-        is exact for trackers that report ground-truth poses.
-        """
+        """Sim(3) from the map frame to ground truth (:func:`align_poses` on the keyframe poses), and
+        ``{"ate_rmse_cm", "trajectory_length_m", "sim3_scale"}``, the ATE after Umeyama's Sim(3) on
+        the camera centres (evo's ``-as``; as given, and said so, when the keyframes are too few or
+        collinear for it)."""
         gt = torch.from_numpy(self.sequence.ground_truth.poses[frame_ids.numpy()])
         known = torch.isfinite(gt).all(dim=(1, 2))
         est_c, gt_c = poses[known][:, :3, 3].double(), gt[known][:, :3, 3]
         extra: dict[str, float] = {"trajectory_length_m": trajectory_length(gt_c) if len(gt_c) > 1 else 0.0}
         try:
-            rmse, sim3 = ate_rmse(est_c, gt_c, align="sim3")
+            rmse, _ = ate_rmse(est_c, gt_c, align="sim3")
         except ValueError as err:
-            log.warning("Sim(3) alignment not possible (%s); using the identity", err)
-            rmse, sim3 = ate_rmse(est_c, gt_c, align="none") if len(gt_c) else (float("nan"), Sim3.identity())
+            log.warning("ATE: Sim(3) alignment not possible (%s); trajectory compared as given", err)
+            rmse = ate_rmse(est_c, gt_c, align="none")[0] if len(gt_c) else float("nan")
+        sim3 = align_poses(poses[known].double(), gt[known]) if len(gt_c) else Sim3.identity()
         extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale)
         return sim3, extra
 

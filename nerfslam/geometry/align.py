@@ -128,3 +128,37 @@ def umeyama(
     s = float((D * S).sum() / src_c.pow(2).sum(dim=1).mean()) if with_scale else 1.0
     t = mu_dst - s * (R @ mu_src)
     return s, R, t
+
+
+def align_poses(src_c2w: torch.Tensor, dst_c2w: torch.Tensor) -> Sim3:
+    """Similarity transform that moves camera poses ``src_c2w (N, 4, 4)`` onto ``dst_c2w (N, 4, 4)``,
+    orientations included (to render a ground-truth view from an estimated map, say).
+
+    The rotation is the chordal mean of ``R_dst_i R_src_i^T`` (the SVD projection of their sum onto
+    SO(3)); scale and translation then minimise the camera-centre error with that rotation fixed
+    (scale 1 when the source centres coincide).  :func:`umeyama` on the centres alone leaves the
+    rotation about a near-straight trajectory poorly determined: a degree of it costs a held-out render
+    several pixels of misregistration, though the ATE hardly moves.
+
+    Returns:
+        the :class:`Sim3` (float64, on the device of ``src_c2w``).
+    """
+    if src_c2w.shape != dst_c2w.shape or src_c2w.ndim != 3 or src_c2w.shape[1:] != (4, 4) or len(src_c2w) == 0:
+        raise ValueError(f"align_poses expects two (N, 4, 4) pose stacks with N >= 1, got {tuple(src_c2w.shape)} "
+                         f"and {tuple(dst_c2w.shape)}")
+    src = src_c2w.to(torch.float64)
+    dst = dst_c2w.to(device=src.device, dtype=torch.float64)
+    if not (torch.isfinite(src).all() and torch.isfinite(dst).all()):
+        raise ValueError("align_poses: the poses contain NaN or infinite values")
+    U, _, Vh = torch.linalg.svd((dst[:, :3, :3] @ src[:, :3, :3].transpose(1, 2)).sum(dim=0))
+    S = torch.ones(3, dtype=torch.float64, device=src.device)
+    S[2] = torch.sign(torch.linalg.det(U @ Vh))
+    R = U @ torch.diag(S) @ Vh
+    src_c, dst_c = src[:, :3, 3], dst[:, :3, 3]
+    mu_src, mu_dst = src_c.mean(dim=0), dst_c.mean(dim=0)
+    rotated = (src_c - mu_src) @ R.T
+    spread = float(rotated.pow(2).sum())
+    s = float((rotated * (dst_c - mu_dst)).sum() / spread) if spread > 1e-18 else 1.0
+    if s <= 0:
+        raise ValueError("align_poses: the camera centres are mirrored under the orientations' rotation (scale <= 0)")
+    return Sim3(s, R, mu_dst - s * (R @ mu_src))

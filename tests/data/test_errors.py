@@ -200,3 +200,12 @@ def test_tum_camera_must_be_known(tum_copy, tmp_path):
     named = shutil.copytree(tum_copy, tmp_path / "rgbd_dataset_freiburg2_desk")
     sequence = build("dataset", TUMConfig(name="tum", path=str(named)))
     assert sequence.native_intrinsics.fx == 520.9 and sequence.name == "freiburg2_desk"
+
+
+def test_replica_root_and_scene_name_the_scene_folder(tiny_scene):
+    sequence = build("dataset", ReplicaConfig(name="replica", root=str(tiny_scene.parent), scene=tiny_scene.name))
+    assert sequence.name == tiny_scene.name and len(sequence) == len(replica(tiny_scene))
+    with pytest.raises(DataError, match=r"room9: dataset folder not found \(dataset.root / dataset.scene\)"):
+        build("dataset", ReplicaConfig(name="replica", root=str(tiny_scene.parent), scene="room9"))
+    with pytest.raises(DataError, match="dataset.scene is empty"):
+        build("dataset", ReplicaConfig(name="replica", root=str(tiny_scene.parent)))

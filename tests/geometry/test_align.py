@@ -5,7 +5,7 @@ import pytest
 import torch
 from evo.core import geometry as evo_geometry
 
-from nerfslam.geometry.align import Sim3, umeyama
+from nerfslam.geometry.align import Sim3, align_poses, umeyama
 from nerfslam.geometry.lie import se3_exp, so3_exp
 
 
@@ -111,3 +111,33 @@ def test_apply_poses_keeps_rigid_poses_and_scales_depth():
     assert sim.apply_poses(c2w.float()).dtype == torch.float32
     with pytest.raises(ValueError, match="4, 4"):
         sim.apply_poses(torch.zeros(3, 3, 4))
+
+
+def _random_poses(gen: torch.Generator, count: int, spread: torch.Tensor) -> torch.Tensor:
+    """``(count, 4, 4)`` camera-to-world poses, random orientations, centres ``randn * spread (3,)``."""
+    poses = torch.eye(4, dtype=torch.float64).repeat(count, 1, 1)
+    poses[:, :3, :3] = so3_exp(torch.randn(count, 3, generator=gen, dtype=torch.float64))
+    poses[:, :3, 3] = torch.randn(count, 3, generator=gen, dtype=torch.float64) * spread
+    return poses
+
+
+def test_align_poses_recovers_a_known_sim3_even_on_a_straight_trajectory():
+    gen = torch.Generator().manual_seed(4)
+    truth = _random_sim3(gen, 1.7)
+    # Centres nearly on a line: the rotation about it is all but free for Umeyama on the centres.
+    src = _random_poses(gen, 12, torch.tensor([1.0, 1e-4, 1e-4], dtype=torch.float64))
+    dst = truth.apply_poses(src)
+    found = align_poses(src, dst)
+    assert found.scale == pytest.approx(1.7, rel=1e-10)
+    torch.testing.assert_close(found.rotation, truth.rotation, atol=1e-10, rtol=0)
+    torch.testing.assert_close(found.translation, truth.translation, atol=1e-10, rtol=0)
+    # Noisy orientations: the rotation is their mean, close to the truth; one pose: scale 1.
+    noisy = dst.clone()
+    noisy[:, :3, :3] = so3_exp(torch.randn(12, 3, generator=gen, dtype=torch.float64) * 0.01) @ dst[:, :3, :3]
+    angle = torch.arccos(((align_poses(src, noisy).rotation.T @ truth.rotation).trace() - 1) / 2)
+    assert angle < 0.01
+    single = align_poses(src[:1], dst[:1])
+    assert single.scale == 1.0
+    torch.testing.assert_close(single.apply_poses(src[:1]), dst[:1], atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="align_poses expects"):
+        align_poses(src[:, :3], dst[:, :3])

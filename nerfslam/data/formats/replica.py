@@ -36,6 +36,19 @@ class ReplicaConfig(DatasetConfig):
 
     fps: float = 30.0
     """Frame rate the renders stand for (the layout has no timestamps): timestamp = index / fps."""
+    root: str = ""
+    """Folder holding several scene folders (NICE-SLAM's ``Datasets/Replica``); with ``scene``, the
+    sequence is ``root/scene`` and ``path`` is not used (so a sweep can grid over scenes)."""
+    scene: str = ""
+    """Scene folder under ``root``, e.g. ``room0``."""
+
+    def scene_folder(self) -> Path:
+        """The scene folder this config names: ``root/scene`` when ``root`` is set, else ``path``."""
+        if self.root:
+            if not self.scene:
+                raise DataError(f"dataset.root is {self.root!r} but dataset.scene is empty; name a scene folder, e.g. room0")
+            return Path(self.root).expanduser() / self.scene
+        return Path(self.path).expanduser()
 
 
 @register("dataset", "replica", ReplicaConfig)
@@ -43,9 +56,10 @@ class ReplicaDataset(Sequence):
     """A Replica-layout scene folder as a :class:`Sequence`."""
 
     def __init__(self, config: ReplicaConfig, **_: object) -> None:
-        root = Path(config.path).expanduser()
-        if not config.path or not root.is_dir():
-            raise DataError(f"{root}: dataset folder not found (dataset.path)")
+        root = config.scene_folder()
+        if not root.is_dir() or not (config.path or config.root):
+            key = "dataset.root / dataset.scene" if config.root else "dataset.path"
+            raise DataError(f"{root}: dataset folder not found ({key})")
         intrinsics, scale = read_cam_params(root)
         rgb, depth = _list_frames(root)
         poses = read_replica_trajectory(root / "traj.txt")

@@ -92,6 +92,8 @@ class SyntheticDataset(ReplicaDataset):
     rendered resolution."""
 
     def __init__(self, config: SyntheticConfig, **_: object) -> None:
+        if config.root:
+            raise ConfigError("dataset.root: the synthetic dataset does not use it (dataset.cache_dir or dataset.path say where scenes go)")
         folder = ensure_scene(config)
         replica = ReplicaConfig(name="replica", path=str(folder), start=config.start, stop=config.stop,
                                 stride=config.stride, fps=config.fps)

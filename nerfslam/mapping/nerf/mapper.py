@@ -115,8 +115,10 @@ class NeRFMapperConfig(ComponentConfig):
     near: float = 0.05
     """Samples start at least this far (z, map units) in front of the camera."""
     bounds_padding: float = 0.05
-    """The scene box (given, or derived from the first packet) is padded by this fraction of its
-    extent on each side, so that surfaces on its faces lie inside the field."""
+    """The scene box (given, or derived from the keyframes at the first step) is padded by this
+    fraction of its extent on each side, so that surfaces on its faces lie inside the field.  When
+    mapping starts after the first keyframes only (``trainer.frames_per_step > 0``), a larger value
+    leaves room for what later keyframes see."""
     occupancy_resolution: int = 64
     """Occupancy-grid cells along each axis."""
     occupancy_step: float = 0.01
@@ -157,26 +159,25 @@ def pad_bounds(bounds: np.ndarray, padding: float) -> np.ndarray:
     return np.stack([bounds[0] - pad, bounds[1] + pad])
 
 
-def bounds_from_packet(packet: KeyframePacket) -> np.ndarray:
-    """Scene box ``(2, 3)`` enclosing the camera centres and the back-projected valid depths of
-    ``packet`` (their 0.5 / 99.5 percentiles, so that stray depths do not inflate it)."""
-    centres = packet.poses[:, :3, 3].double()
+def bounds_from_keyframes(poses: torch.Tensor, depths: torch.Tensor | None, intrinsics: Intrinsics) -> np.ndarray:
+    """Scene box ``(2, 3)`` enclosing the camera centres of ``poses (K, 4, 4)`` and the back-projected
+    valid pixels of ``depths (K, H, W)`` (0 or NaN invalid; None: cameras only), their 0.5 / 99.5
+    percentiles, so that stray depths do not inflate it."""
+    centres = poses[:, :3, 3].double()
     points = [centres]
-    if packet.depths is not None:
-        step = max(1, int(math.sqrt(packet.intrinsics.width * packet.intrinsics.height / 4096)))
-        rays = packet.intrinsics.rays(dtype=torch.float64)[::step, ::step]
-        for pose, depth in zip(packet.poses.double(), packet.depths.double()[:, ::step, ::step]):
+    if depths is not None:
+        step = max(1, int(math.sqrt(intrinsics.width * intrinsics.height / 4096)))
+        rays = intrinsics.rays(dtype=torch.float64, device=poses.device)[::step, ::step]
+        for pose, depth in zip(poses.double(), depths.double()[:, ::step, ::step]):
             valid = torch.isfinite(depth) & (depth > 0)
             cam = rays[valid] * depth[valid][:, None]
             points.append(cam @ pose[:3, :3].T + pose[:3, 3])
-    elif len(packet) < 2:
-        raise ValueError(
-            "mapper: no scene bounds were given and the first packet has neither depths nor two cameras to span a box"
-        )
+    if sum(len(p) for p in points[1:]) == 0 and len(centres) < 2:
+        raise ValueError("mapper: no scene bounds were given and the keyframes have neither depths nor two cameras to span a box")
     cloud = torch.cat(points)
     lo = torch.minimum(torch.quantile(cloud, 0.005, dim=0), centres.amin(0))
     hi = torch.maximum(torch.quantile(cloud, 0.995, dim=0), centres.amax(0))
-    return torch.stack([lo, hi]).numpy()
+    return torch.stack([lo, hi]).cpu().numpy()
 
 
 @register("mapper", "nerf", NeRFMapperConfig)
@@ -187,8 +188,10 @@ class NeRFMapper:
         config: the mapper's settings.
         seed: seeds the field's initialisation and the ray sampling.
         device: where the field and keyframes live.
-        bounds: ``(2, 3)`` world min and max corners of the scene, or None to derive them from the
-            first packet (:func:`bounds_from_packet`); padded by ``bounds_padding`` either way.
+        bounds: ``(2, 3)`` world min and max corners of the scene, or None to derive them from all
+            keyframes received before the first step (:func:`bounds_from_keyframes`; a monocular
+            tracker's map frame is its own, so ground-truth bounds do not apply); padded by
+            ``bounds_padding`` either way.
     """
 
     def __init__(self, config: NeRFMapperConfig, seed: int = 0, device: torch.device | str | None = None, bounds=None, **_):
@@ -232,6 +235,21 @@ class NeRFMapper:
                 update_every=c.occupancy_update_every, warmup_steps=c.occupancy_warmup,
             ).to(self.device)
 
+    def build_field(self) -> None:
+        """Create the field over the box the keyframes received so far span, unless it exists.
+
+        Called by the first :meth:`step` (or render): the box then covers every keyframe tracked
+        before mapping began, not only the first packet's view of the scene, which for a camera
+        that turns can miss half the room."""
+        if self.field is not None:
+            return
+        if len(self.keyframes) == 0:
+            raise RuntimeError("NeRFMapper: no keyframes yet; add a packet first")
+        box = bounds_from_keyframes(self.keyframes.poses, self.keyframes.depths, self.keyframes.intrinsics)
+        self._bounds = pad_bounds(box, self.config.bounds_padding)
+        log.info("NeRF mapper: scene box %s from %d keyframes", np.round(self._bounds, 3).tolist(), len(self.keyframes))
+        self._build_field(self._bounds)
+
     @property
     def bounds(self) -> np.ndarray | None:
         """The (padded) scene box ``(2, 3)`` the field covers (None until known)."""
@@ -245,9 +263,6 @@ class NeRFMapper:
                 f"mapper.depth_loss is {self.config.depth_loss!r} but the packet of frames {packet.frame_ids.tolist()} "
                 "carries no depths; use depth_loss: none or a tracker that gives depth"
             )
-        if self.field is None:
-            self._bounds = pad_bounds(bounds_from_packet(packet), self.config.bounds_padding)
-            self._build_field(self._bounds)
         new, moved = self.keyframes.add(packet)
         if len(new):
             self.poses.grow(len(new), self.pose_optimizer)
@@ -258,6 +273,7 @@ class NeRFMapper:
         """One Adam iteration on ``rays_per_batch`` random keyframe pixels; the losses and sample count."""
         if len(self.keyframes) == 0:
             raise RuntimeError("NeRFMapper.step: no keyframes yet; add a packet first")
+        self.build_field()
         c = self.config
         batch = self.keyframes.sample(c.rays_per_batch, self.generator)
         poses = self._refined_poses(grad=c.refine_poses)[batch.keyframe]
@@ -304,8 +320,7 @@ class NeRFMapper:
         """Colour and z-depth of the whole image of ``intrinsics`` from ``c2w (4, 4)``, in chunks of
         ``render_chunk`` rays; depth is the expected termination depth given that the ray terminates
         (``sum w t / opacity``), NaN where the opacity is below ``min_opacity``.  CPU tensors."""
-        if self.field is None:
-            raise RuntimeError("NeRFMapper.render: the field does not exist yet; add a packet first")
+        self.build_field()
         c2w = torch.as_tensor(c2w, dtype=torch.float32, device=self.device)
         dirs_cam = intrinsics.rays(self.device).reshape(-1, 3)
         directions = dirs_cam @ c2w[:3, :3].T
@@ -327,8 +342,7 @@ class NeRFMapper:
         """Write ``nerf_mapper.ckpt`` into ``run_dir``: config, bounds, field state (hash table and MLP
         weights in float16, which halves the ~60 MB table of the default grid), occupancy grid, frame
         ids, prior poses and pose corrections."""
-        if self.field is None:
-            raise RuntimeError("NeRFMapper.save: nothing to save before the first packet")
+        self.build_field()
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         field = {k: (v.half() if k != "bounds" else v).cpu() for k, v in self.field.state_dict().items()}

@@ -6,7 +6,7 @@ import torch
 from box_room import ROOM, BoxRoom
 from nerf_scene import perturb, room_packet
 from nerfslam.config.registry import lookup
-from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig, bounds_from_packet, pad_bounds
+from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig, bounds_from_keyframes, pad_bounds
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -53,6 +53,7 @@ def test_training_reduces_the_loss_and_renders(room, sampler):
 def test_depth_is_nan_where_nothing_is_hit(room):
     mapper = _mapper(room)
     mapper.add_packet(room_packet(room, [0]))
+    mapper.build_field()
     # Density e^-20 everywhere: an empty scene, nothing to terminate on.
     with torch.no_grad():
         mapper.field.density_mlp[-1].bias.fill_(-20.0)
@@ -92,18 +93,24 @@ def test_pose_corrections_stay_zero_without_refinement(room):
     torch.testing.assert_close(mapper.keyframe_poses()[1], torch.from_numpy(room.poses[[0, 1]]).float())
 
 
-def test_bounds_from_packet_enclose_the_scene(room):
+def test_bounds_from_keyframes_enclose_the_scene(room):
     packet = room_packet(room, [0, 3, 7])
-    bounds = bounds_from_packet(packet)
+    bounds = bounds_from_keyframes(packet.poses, packet.depths, packet.intrinsics)
     assert bounds.shape == (2, 3)
     # The room is 4 x 2 x 4; seen from inside, the box reaches close to its walls.
     centres = packet.poses[:, :3, 3].numpy()
     assert (bounds[0] <= centres.min(0)).all() and (bounds[1] >= centres.max(0)).all()
     assert (bounds[0] > ROOM[0] - 1.0).all() and (bounds[1] < ROOM[1] + 1.0).all()
     assert (bounds[1] - bounds[0]).min() > 1.4
+    # The mapper's box covers every keyframe received before its first step, not the first packet's.
     mapper = NeRFMapper(NeRFMapperConfig(**TINY, bounds_padding=0.1), seed=0, bounds=None)
-    mapper.add_packet(packet)
+    mapper.add_packet(room_packet(room, [0]))
+    mapper.add_packet(room_packet(room, [3, 7]))
+    assert mapper.field is None
+    mapper.step()
     np.testing.assert_allclose(mapper.bounds, bounds + [-0.1 * (bounds[1] - bounds[0]), 0.1 * (bounds[1] - bounds[0])])
+    first_only = bounds_from_keyframes(packet.poses[:1], packet.depths[:1], packet.intrinsics)
+    assert np.abs(first_only - bounds).max() > 0.1
     # Given bounds are padded the same way.
     np.testing.assert_allclose(pad_bounds(ROOM, 0.05), [[-2.2, -1.1, -2.2], [2.2, 1.1, 2.2]])
     given = NeRFMapper(NeRFMapperConfig(**TINY), seed=0, bounds=ROOM)
@@ -162,6 +169,7 @@ def test_a_non_finite_loss_skips_the_update_instead_of_poisoning_the_field(room,
 
     mapper = _mapper(room)
     mapper.add_packet(room_packet(room, [0, 1]))
+    mapper.build_field()
     before = [p.detach().clone() for p in mapper.field.parameters()]
     monkeypatch.setattr(mapper_module, "rgb_loss", lambda pred, target: torch.tensor(float("nan")))
     stats = mapper.step()
