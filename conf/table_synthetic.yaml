@@ -9,7 +9,7 @@ dataset: {name: synthetic, frames: 200, width: 320, height: 240}
 tracker: {name: dense_ba}
 covariance: {name: marginal}
 mapper: {name: nerf, depth_loss: weighted, refine_poses: true}
-trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 30, eval_every_steps: 0}
+trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 60, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
 log: {tensorboard: false}
 sweep:

@@ -42,8 +42,9 @@ class RunResult:
         ate_rmse_cm: trajectory error after Sim(3) alignment, when the run has one.
         wall_s: wall-clock seconds of the run, when recorded.
         experiment: the experiment's name, when recorded.
-        curve: ``{column: (R,) float array}`` from ``metrics.csv`` (NaN where a cell is empty), or None
-            when the run has no metrics.csv or it has no rows.
+        curve: ``{column: (R,) float array}`` from ``metrics.csv`` (NaN where a cell is empty): the
+            scheduled evaluations, without the final one when there are others (see
+            :func:`scheduled_evaluations`); None when the run has no metrics.csv or it has no rows.
     """
 
     run_id: str
@@ -121,6 +122,18 @@ def read_curve(path: Path) -> dict[str, np.ndarray] | None:
     return {name: values[keep] for name, values in columns.items()}
 
 
+def scheduled_evaluations(curve: dict[str, np.ndarray] | None) -> dict[str, np.ndarray] | None:
+    """A finished run's curve without its last row, the final evaluation, when rows come before it.
+
+    The Trainer writes the final evaluation last, on ``eval.max_views`` views, while the scheduled
+    ones score ``eval.schedule_views``: drawn on one line, the change of view set would pass for a
+    jump in quality at the end.  The final numbers are the tables' (``results.json``).
+    """
+    if curve is None or len(curve["Iter"]) < 2:
+        return curve
+    return {name: values[:-1] for name, values in curve.items()}
+
+
 def _read_results(path: Path) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
@@ -155,7 +168,7 @@ def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
         ate_rmse_cm=_number(data["metrics"].get("ate_rmse_cm")),
         wall_s=_number(timing.get("wall_s")),
         experiment=data.get("experiment"),
-        curve=read_curve(curve_path) if curve_path.is_file() else None,
+        curve=scheduled_evaluations(read_curve(curve_path)) if curve_path.is_file() else None,
     )
 
 

@@ -47,10 +47,12 @@ def _write_run(exp: Path, run_id, variant, index, scene, train, held, ate, curve
     }
     (run_dir / "results.json").write_text(json.dumps(results))
     if curve_rows is None:
-        # PSNR rises and L1 falls towards the final values; 10 ms per iteration.
+        # PSNR rises and L1 falls towards the final values; 10 ms per iteration.  As the Trainer
+        # writes it, the last row is the final evaluation (more views, so other numbers).
         curve_rows = [(it, it * 0.01, train[0] * it / 100, train[1] + 10 * (1 - it / 100),
                        "" if held is None else held[0] * it / 100, "" if held is None else held[1])
                       for it in (10, 50, 100)]
+        curve_rows.append((100, 1.0, train[0] + 5, train[1], "" if held is None else held[0] + 5, "" if held is None else held[1]))
     lines = [CSV_HEADER] + [f"{it},{dt},{p},{l1},0.5,{hp},{hl},,,3,10,0.1" for it, dt, p, l1, hp, hl in curve_rows]
     (run_dir / "metrics.csv").write_text("\n".join(lines) + "\n")
     return run_dir
@@ -163,7 +165,7 @@ def test_convergence_lines_are_variant_means(experiment):
     assert labels == ["weighted depth", "no depth", "train views", "held-out views"]
     weighted_psnr = psnr_ax.lines[0]  # first variant, train views
     np.testing.assert_allclose(weighted_psnr.get_xdata(), [10, 50, 100])
-    # Mean of the final PSNRs 26, 28, 26 scaled by it/100.
+    # Mean of the final PSNRs 26, 28, 26 scaled by it/100: the scheduled evaluations, not the final one.
     np.testing.assert_allclose(weighted_psnr.get_ydata(), np.array([0.1, 0.5, 1.0]) * (26 + 28 + 26) / 3)
     assert psnr_ax.get_xlabel() == "Iter [-]" and l1_ax.get_ylabel() == "Depth L1 [cm]"
 
@@ -221,3 +223,13 @@ def test_atomic_write_keeps_the_old_file_when_interrupted(tmp_path, monkeypatch)
         atomic_write(target, "new")
     assert target.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["table.md"]
+
+
+def test_scheduled_evaluations_drop_only_a_final_row_that_follows_others():
+    from nerfslam.report.collect import scheduled_evaluations
+
+    only_final = {"Iter": np.array([500.0]), "PSNR": np.array([30.0])}
+    assert scheduled_evaluations(only_final) is only_final  # e.g. fusion runs: no schedule
+    curve = {"Iter": np.array([100.0, 200.0, 200.0]), "PSNR": np.array([20.0, 25.0, 27.0])}
+    np.testing.assert_array_equal(scheduled_evaluations(curve)["PSNR"], [20.0, 25.0])
+    assert scheduled_evaluations(None) is None
