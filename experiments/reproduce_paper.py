@@ -58,7 +58,7 @@ EXPERIMENTS = (
     PaperExperiment(
         "table_synthetic", "conf/table_synthetic.yaml",
         "Table 1: Depth L1 and PSNR per scene for TSDF-Fusion, sigma-Fusion, NeRF without depth and ours; "
-        "Fig. 1; 'ours' in Fig. 5",
+        "Fig. 1",
         overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig5_s}]"), quick=QUICK_NERF),
     PaperExperiment(
         "table_fusion", "conf/table_fusion.yaml",
@@ -66,7 +66,7 @@ EXPERIMENTS = (
         overrides=("log.save_keyframes=true",)),
     PaperExperiment(
         "ablation_pose", "conf/ablation_pose.yaml",
-        "Fig. 5: renders after 60 s with ground-truth / noisy poses and ground-truth / no depth",
+        "Fig. 5: renders after 60 s with ground-truth / noisy poses and ground-truth / no depth, and ours",
         overrides=("log.snapshot_times_s=[{fig5_s}]",), quick=QUICK_NERF),
     PaperExperiment(
         "ablation_depth", "conf/ablation_depth.yaml",
@@ -128,7 +128,7 @@ FIGURES = (
     PaperFigure("fig5_pose_depth_ablation", "Fig. 5: renders after 60 s, pose and depth variants",
                 sources=((("ablation_pose", "gt pose + gt depth"), ("ablation_pose", "gt pose + no depth"),
                           ("ablation_pose", "noisy pose + no depth"), ("ablation_pose", "noisy pose + gt depth")),),
-                extra=(("table_synthetic", "ours"),), build=_fig5),
+                extra=(("ablation_pose", "ours"),), build=_fig5),
     PaperFigure("fig6_depth_weighting", "Fig. 6: raw vs weighted depth after 120 s, point cloud before/after thresholding",
                 sources=((("ablation_depth", "raw depth"), ("ablation_depth", "weighted depth")),), build=_fig6),
     PaperFigure("depth_calibration", "Depth error against predicted sigma (tracker's last window)",

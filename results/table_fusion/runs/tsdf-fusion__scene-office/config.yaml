@@ -13,6 +13,7 @@ dataset:
   width: 320
   height: 240
   fps: 30.0
+  root: ''
   scene: office
   seed: 0
   frames: 200

@@ -1,0 +1,80 @@
+name: table_synthetic
+description: Depth L1 and PSNR per scene from the dense BA tracker (paper Table 1)
+seed: 0
+device: auto
+threads: 0
+plugins: []
+dataset:
+  name: synthetic
+  path: ''
+  start: 0
+  stop: -1
+  stride: 1
+  width: 320
+  height: 240
+  fps: 30.0
+  root: ''
+  scene: library
+  seed: 0
+  frames: 200
+  supersample: 4
+  cache_dir: ''
+tracker:
+  name: dense_ba
+  ba_downsample: 4
+  window: 8
+  neighbors: 2
+  keyframe_flow_px: 2.5
+  iterations: 4
+  motion_iterations: 3
+  init_iterations: 10
+  final_iterations: 8
+  init_min_parallax_deg: 1.0
+  init_max_flow_px: 12.0
+  init_top_fraction: 0.3
+  flow_noise_px: 0.25
+  ba:
+    huber_px: 1.0
+    depth_prior: 0.01
+    scale_prior: 1000000.0
+    lm_lambda: 0.0001
+    min_inverse_depth: 0.001
+    max_inverse_depth: 100.0
+    tolerance: 0.001
+  flow:
+    preset: medium
+    finest_scale: -1
+    max_width: 320
+    fb_sigma_px: 0.5
+    texture_tau: 0.12
+covariance:
+  name: marginal
+mapper:
+  name: tsdf
+  voxels: 256
+  truncation_voxels: 10.0
+  weight_dropoff: true
+  bounds_padding: 0.1
+trainer:
+  max_steps: 100000
+  max_time_s: 120.0
+  frames_per_step: 0
+  eval_every_steps: 0
+  eval_every_s: 60.0
+  progress: true
+eval:
+  protocols:
+  - train_views
+  - held_out
+  width: 0
+  height: 0
+  held_out_stride: 5
+  max_views: 8
+  schedule_views: 2
+log:
+  tensorboard: false
+  snapshot_frames: []
+  snapshot_times_s:
+  - 60.0
+  save_keyframes: true
+  save_mapper: true
