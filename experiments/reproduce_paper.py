@@ -47,9 +47,10 @@ class PaperExperiment:
 SNAPSHOT_TIMES = {"full": {"fig5_s": 60, "fig6_s": 120}, "quick": {"fig5_s": 3, "fig6_s": 6}}
 """Mapping seconds at which Fig. 5 and Fig. 6 show the renders (the paper: 60 s and 120 s)."""
 
-QUICK_OVERRIDES = ("dataset.frames=32", "dataset.width=80", "dataset.height=60", "dataset.supersample=1",
+QUICK_OVERRIDES = ("dataset.frames=32", "dataset.width=160", "dataset.height=120", "dataset.supersample=1",
                    "eval.max_views=2")
-"""Every experiment under ``--quick``: a short, small synthetic sequence."""
+"""Every experiment under ``--quick``: a short, small synthetic sequence (at 80x60 the dense BA
+tracker's 1/4-resolution flow is 20x15 pixels and never moves 2.5 px in 32 frames: no keyframe)."""
 
 QUICK_NERF = ("trainer.max_time_s=6", "trainer.eval_every_s=3", "eval.schedule_views=1")
 """``--quick`` budgets of the NeRF experiments: 6 s of mapping (the fusion ones are step-limited)."""
