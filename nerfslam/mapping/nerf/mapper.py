@@ -168,7 +168,8 @@ def bounds_from_keyframes(poses: torch.Tensor, depths: torch.Tensor | None, intr
     if depths is not None:
         step = max(1, int(math.sqrt(intrinsics.width * intrinsics.height / 4096)))
         rays = intrinsics.rays(dtype=torch.float64, device=poses.device)[::step, ::step]
-        for pose, depth in zip(poses.double(), depths.double()[:, ::step, ::step]):
+        # Subsample before the float64 copy: the store holds every keyframe at full resolution.
+        for pose, depth in zip(poses.double(), depths[:, ::step, ::step].double()):
             valid = torch.isfinite(depth) & (depth > 0)
             cam = rays[valid] * depth[valid][:, None]
             points.append(cam @ pose[:3, :3].T + pose[:3, 3])
