@@ -2,8 +2,8 @@
 (density by truncated exponential, plus geometric features) and a colour MLP that also reads the view
 direction through spherical harmonics, as in Instant-NGP (64-wide MLPs).
 
-The MLPs run under bfloat16 autocast by default: on the 2-core development CPU that halved their
-time against float32.  torch.compile saved a further ~15 % of a mapper step's CPU time there, but a
+The MLPs compute in bfloat16 by default (:class:`~nerfslam.mapping.nerf.mlp.ReluMLP`): on the 2-core
+development CPU that halved their time against float32.  torch.compile saved a further ~15 % of a mapper step's CPU time there, but a
 cold compile took 20-100 s, more than a 120 s mapping budget can repay, so the MLPs run eagerly.
 """
 
@@ -14,9 +14,10 @@ from torch import nn
 
 from nerfslam.mapping.nerf.encoding import SH_COEFFICIENTS, spherical_harmonics
 from nerfslam.mapping.nerf.hashgrid import HashGrid
+from nerfslam.mapping.nerf.mlp import ReluMLP
 
-MLP_PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}
-"""Values of ``mapper.mlp_precision``: the autocast dtype of the MLPs (None: no autocast)."""
+MLP_PRECISIONS = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+"""Values of ``mapper.mlp_precision``: the dtype the MLPs compute in."""
 
 
 class _TruncatedExp(torch.autograd.Function):
@@ -39,21 +40,14 @@ def truncated_exp(x: torch.Tensor) -> torch.Tensor:
     return _TruncatedExp.apply(x)
 
 
-def _mlp(width_in: int, hidden: int, layers: int, width_out: int) -> nn.Sequential:
-    """``layers`` hidden ReLU layers of ``hidden`` units between ``width_in`` and ``width_out``."""
-    modules: list[nn.Module] = []
-    for i in range(layers):
-        modules += [nn.Linear(width_in if i == 0 else hidden, hidden), nn.ReLU()]
-    modules.append(nn.Linear(hidden if layers else width_in, width_out))
-    return nn.Sequential(*modules)
-
-
 class RadianceField(nn.Module):
     """Density and colour at world points.
 
-    The colour MLP reads ``[SH(direction), geometric features]``.  The direction is constant along a
-    ray, so its share of the first layer (``W_sh @ SH + b``) is computed once per ray and added to
-    each sample's ``W_geo @ geo``: the same network as concatenating per sample, at less cost.
+    The colour MLP reads ``[SH(direction), geometric features]``.  The view direction's encoding is
+    computed once per ray and copied to its samples without a gradient: a pose correction learns from
+    where its samples lie, not from view-dependent colour, and the copy then needs no backward pass
+    (a gathered term that does, e.g. the first layer's per-ray share ``W_sh @ SH``, costs an
+    accumulating scatter of every sample's gradient: ~10 % of a mapper step on the 2-core CPU).
     Density and colour are separate calls so that a renderer can skip the colour of samples that
     carry no weight.
 
@@ -98,9 +92,9 @@ class RadianceField(nn.Module):
             implementation=hashgrid_implementation,
         )
         self.sh_degree = sh_degree
-        self.density_mlp = _mlp(num_levels * features_per_level, hidden_dim, density_layers, 1 + geo_feature_dim)
-        self.color_mlp = _mlp(SH_COEFFICIENTS[sh_degree] + geo_feature_dim, hidden_dim, color_layers, 3)
-        self.autocast_dtype = MLP_PRECISIONS[mlp_precision]
+        dtype = MLP_PRECISIONS[mlp_precision]
+        self.density_mlp = ReluMLP(num_levels * features_per_level, hidden_dim, density_layers, 1 + geo_feature_dim, dtype)
+        self.color_mlp = ReluMLP(SH_COEFFICIENTS[sh_degree] + geo_feature_dim, hidden_dim, color_layers, 3, dtype)
 
     def mlp_parameters(self) -> list[nn.Parameter]:
         """Parameters of the MLPs (the rest are the hash table's)."""
@@ -110,15 +104,10 @@ class RadianceField(nn.Module):
         """World ``points (N, 3)`` mapped to the grid's [0, 1]^3 (clamped at the faces)."""
         return ((points - self.bounds[0]) / (self.bounds[1] - self.bounds[0])).clamp(0.0, 1.0)
 
-    def _autocast(self, device: torch.device):
-        return torch.autocast(device.type, dtype=self.autocast_dtype or torch.float32, enabled=self.autocast_dtype is not None)
-
     def density_and_features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Density ``(N,)`` (float32) and geometric features ``(N, geo_feature_dim)`` (the MLP dtype)
         at world ``points (N, 3)``."""
-        features = self.grid(self.to_unit_cube(points))
-        with self._autocast(points.device):
-            out = self.density_mlp(features)
+        out = self.density_mlp(self.grid(self.to_unit_cube(points)))
         return truncated_exp(out[:, 0].float()), out[:, 1:]
 
     def density(self, points: torch.Tensor) -> torch.Tensor:
@@ -128,21 +117,16 @@ class RadianceField(nn.Module):
     def colour(self, geo: torch.Tensor, directions: torch.Tensor, ray_indices: torch.Tensor | None = None) -> torch.Tensor:
         """Colour ``(N, 3)`` in [0, 1] of samples with geometric features ``geo (N, G)`` on rays with
         unit ``directions (R, 3)``: sample ``n`` lies on ray ``ray_indices[n]`` (``(N,)``) or, when
-        None, samples are ray-major with ``N / R`` per ray."""
-        if ray_indices is None and geo.shape[0] % max(directions.shape[0], 1):
-            raise ValueError(f"RadianceField: {geo.shape[0]} samples do not split evenly over {directions.shape[0]} rays")
-        with self._autocast(geo.device):
-            sh = spherical_harmonics(directions, self.sh_degree)
-            first = self.color_mlp[0]
-            n_sh = sh.shape[-1]
-            per_ray = nn.functional.linear(sh, first.weight[:, :n_sh], first.bias)
-            per_sample = nn.functional.linear(geo, first.weight[:, n_sh:])
-            if ray_indices is None:
-                rays = directions.shape[0]
-                hidden = (per_sample.view(rays, -1, per_sample.shape[-1]) + per_ray[:, None, :]).view_as(per_sample)
-            else:
-                hidden = per_sample + per_ray[ray_indices]
-            return torch.sigmoid(self.color_mlp[1:](hidden).float())
+        None, samples are ray-major with ``N / R`` per ray.  No gradient flows to ``directions``
+        (see the class docstring)."""
+        if ray_indices is None:
+            rays = directions.shape[0]
+            if geo.shape[0] % max(rays, 1):
+                raise ValueError(f"RadianceField: {geo.shape[0]} samples do not split evenly over {rays} rays")
+            ray_indices = torch.arange(rays, device=geo.device).repeat_interleave(geo.shape[0] // max(rays, 1))
+        with torch.no_grad():
+            sh = spherical_harmonics(directions.detach(), self.sh_degree).index_select(0, ray_indices)
+        return torch.sigmoid(self.color_mlp(torch.cat([sh.to(geo.dtype), geo], dim=-1)).float())
 
     def forward(
         self, points: torch.Tensor, directions: torch.Tensor, ray_indices: torch.Tensor | None = None

@@ -179,13 +179,12 @@ class FusedHashEncoding(torch.autograd.Function):
                              f"{tuple(points.shape)} {points.dtype} on {points.device} and table "
                              f"{tuple(table.shape)} {table.dtype} on {table.device}")
         n, features, num_levels = points.shape[0], table.shape[1], layout.resolution.numel()
-        levels = torch.empty(num_levels, n, features, dtype=table.dtype)
-        _call("forward", table.dtype, points, table, layout=layout, n=n, features=features, result=levels,
+        out = torch.empty(n, num_levels * features, dtype=table.dtype)
+        _call("forward", table.dtype, points, table, layout=layout, n=n, features=features, result=out,
               num_threads=_threads(n, num_levels))
         ctx.save_for_backward(points, table)
         ctx.layout = layout
-        # The kernel writes level-major so each level task streams through its own block.
-        return levels.transpose(0, 1).reshape(n, num_levels * features)
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable

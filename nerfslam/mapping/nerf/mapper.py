@@ -21,6 +21,7 @@ import torch
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.memory import keep_freed_memory
 from nerfslam.mapping.base import Render
 from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
@@ -198,6 +199,8 @@ class NeRFMapper:
     def __init__(self, config: NeRFMapperConfig, seed: int = 0, device: torch.device | str | None = None, bounds=None, **_):
         self.config = config
         self.device = torch.device(device or "cpu")
+        if self.device.type == "cpu":
+            keep_freed_memory()  # each step would otherwise fault its ~100 MB of activations in anew
         self.seed = int(seed)
         self.generator = torch.Generator(self.device).manual_seed(self.seed)
         self.keyframes = KeyframeStore(self.device)
@@ -414,7 +417,7 @@ class NeRFMapper:
         ``min_sample_weight`` get 0 without running the colour MLP."""
         view = torch.nn.functional.normalize(directions, dim=-1)
         active = torch.nonzero(weights.detach() >= self.config.min_sample_weight)[:, 0]
-        colours = self.field.colour(geo[active], view, rays[active])
+        colours = self.field.colour(take_rows(geo, active), view, rays[active])
         return colours.new_zeros(geo.shape[0], 3).index_copy(0, active, colours)
 
     def _sample_density(self, samples: PackedSamples, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
@@ -422,6 +425,29 @@ class NeRFMapper:
         with torch.no_grad():
             rays = samples.ray_indices
             return self.field.density(origins[rays].detach() + samples.t[:, None] * directions[rays].detach())
+
+
+class _TakeRows(torch.autograd.Function):
+    """``x[index]`` for distinct row indices, whose backward copies the gradient rows back
+    (``index_copy``); plain indexing must allow repeated indices and accumulates (``index_put``),
+    ~2x slower on the CPU for the mapper's ``(N, 15)`` features."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows = x.shape[0]
+        return x.index_select(0, index)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        (index,) = ctx.saved_tensors
+        return grad.new_zeros((ctx.rows, *grad.shape[1:])).index_copy_(0, index, grad), None
+
+
+def take_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Rows ``x[index]`` ``(M, ...)`` of ``x (N, ...)`` at distinct ``index (M,)`` (see :class:`_TakeRows`)."""
+    return _TakeRows.apply(x, index)
 
 
 def _adam(groups: list[dict]) -> torch.optim.Adam:

@@ -23,16 +23,16 @@ def test_shapes_and_ranges():
     torch.testing.assert_close(field.density(points), sigma)
 
 
-def test_per_ray_first_layer_equals_concatenated_mlp():
+def test_colour_reads_each_samples_ray_direction():
     field = _field(mlp_precision="float32")
     points = torch.rand(40, 3) * (BOUNDS[1] - BOUNDS[0]) + BOUNDS[0]
     dirs = torch.nn.functional.normalize(torch.randn(8, 3), dim=-1)
     rays = torch.randint(8, (40,), generator=torch.Generator().manual_seed(3)).sort().values
     _, rgb = field(points, dirs, rays)
-    # Dense reference: concatenate SH and geometric features per sample through the same layers.
+    # Reference: each sample's own direction, concatenated with its features, through torch's layers.
     _, geo = field.density_and_features(points)
     x = torch.cat([spherical_harmonics(dirs[rays]), geo], -1)
-    torch.testing.assert_close(rgb, torch.sigmoid(field.color_mlp(x)))
+    torch.testing.assert_close(rgb, torch.sigmoid(torch.nn.Sequential.forward(field.color_mlp, x)))
     # The ray-major form is the same as explicit indices.
     _, rgb_major = field(points, dirs, torch.arange(8).repeat_interleave(5))
     _, rgb_none = field(points, dirs)
@@ -63,6 +63,14 @@ def test_gradients_reach_table_mlps_and_points():
     assert field.grid.table.grad.abs().sum() > 0
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in field.mlp_parameters() if p.ndim == 2)
     assert points.grad.abs().sum() > 0
+
+
+def test_colour_carries_no_gradient_to_directions():
+    field = _field()
+    dirs = torch.nn.functional.normalize(torch.randn(4, 3), dim=-1).requires_grad_()
+    _, geo = field.density_and_features(torch.rand(8, 3))
+    field.colour(geo, dirs).sum().backward()
+    assert dirs.grad is None and field.color_mlp[0].weight.grad.abs().sum() > 0
 
 
 def test_truncated_exp_clamps_the_gradient():

@@ -1,0 +1,73 @@
+"""The field's small ReLU MLPs, with a hand-written backward in the compute dtype.
+
+Under autocast, PyTorch's own ``Linear -> ReLU`` stack spent about a third of its time outside the
+matrix products on the 2-core CPU (torch 2.13, bfloat16): the out-of-place ReLU (4x slower than in
+place) and dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
+parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
+modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, activations
+rectified in place and kept for the backward.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class _ReluMLPFunction(torch.autograd.Function):
+    """``x (N, in)`` through ``Linear``s with ReLU between them, every product in ``dtype``;
+    ``params`` are ``(W_0, b_0, W_1, b_1, ...)`` with ``W_i (out_i, in_i)``.  Returns ``(N, out)`` in
+    ``dtype``; gradients come back in the dtypes of ``x`` and the parameters."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, dtype: torch.dtype, *params: torch.Tensor) -> torch.Tensor:
+        weights = [w.to(dtype) for w in params[0::2]]
+        biases = [b.to(dtype) for b in params[1::2]]
+        inputs = [x.to(dtype)]
+        for i, (w, b) in enumerate(zip(weights, biases)):
+            out = torch.addmm(b, inputs[-1], w.t())
+            if i < len(weights) - 1:
+                inputs.append(out.relu_())
+        ctx.save_for_backward(*inputs, *weights)
+        ctx.x_dtype = x.dtype
+        ctx.param_dtypes = [p.dtype for p in params]
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        saved = ctx.saved_tensors
+        layers = len(saved) // 2
+        inputs, weights = saved[:layers], saved[layers:]
+        grad = grad.to(weights[0].dtype)
+        param_grads: list[torch.Tensor | None] = [None] * (2 * layers)
+        for i in reversed(range(layers)):
+            param_grads[2 * i] = (grad.t() @ inputs[i]).to(ctx.param_dtypes[2 * i])
+            param_grads[2 * i + 1] = grad.sum(0).to(ctx.param_dtypes[2 * i + 1])
+            if i > 0 or ctx.needs_input_grad[0]:
+                grad = grad @ weights[i]
+                if i > 0:  # through the ReLU that made inputs[i]
+                    grad = torch.ops.aten.threshold_backward(grad, inputs[i], 0)
+        grad_x = grad.to(ctx.x_dtype) if ctx.needs_input_grad[0] else None
+        return (grad_x, None, *param_grads)
+
+
+class ReluMLP(nn.Sequential):
+    """``layers`` hidden ReLU layers of ``hidden`` units between ``width_in`` and ``width_out``,
+    computing in ``dtype`` (float32 or bfloat16; parameters stay float32).
+
+    ``mlp(x)``: ``x (N, width_in)`` -> ``(N, width_out)`` in ``dtype``.  The modules are the
+    ``nn.Sequential`` of ``Linear`` and ``ReLU`` layers this is equivalent to.
+    """
+
+    def __init__(self, width_in: int, hidden: int, layers: int, width_out: int, dtype: torch.dtype = torch.float32):
+        modules: list[nn.Module] = []
+        for i in range(layers):
+            modules += [nn.Linear(width_in if i == 0 else hidden, hidden), nn.ReLU()]
+        modules.append(nn.Linear(hidden if layers else width_in, width_out))
+        super().__init__(*modules)
+        self.dtype = dtype
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        params = [p for layer in self if isinstance(layer, nn.Linear) for p in (layer.weight, layer.bias)]
+        return _ReluMLPFunction.apply(x, self.dtype, *params)
