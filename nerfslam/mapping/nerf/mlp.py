@@ -40,10 +40,12 @@ class _ReluMLPFunction(torch.autograd.Function):
         layers = len(saved) // 2
         inputs, weights = saved[:layers], saved[layers:]
         grad = grad.to(weights[0].dtype)
+        ones = grad.new_ones(1, grad.shape[0])
         param_grads: list[torch.Tensor | None] = [None] * (2 * layers)
         for i in reversed(range(layers)):
             param_grads[2 * i] = (grad.t() @ inputs[i]).to(ctx.param_dtypes[2 * i])
-            param_grads[2 * i + 1] = grad.sum(0).to(ctx.param_dtypes[2 * i + 1])
+            # A product with ones: bfloat16 sum(0) converts the whole gradient to float32 first (2x slower).
+            param_grads[2 * i + 1] = (ones @ grad)[0].to(ctx.param_dtypes[2 * i + 1])
             if i > 0 or ctx.needs_input_grad[0]:
                 grad = grad @ weights[i]
                 if i > 0:  # through the ReLU that made inputs[i]

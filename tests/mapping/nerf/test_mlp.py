@@ -30,7 +30,7 @@ def test_float32_values_and_gradients_equal_torch_layers(layers):
     assert out.shape == (50, 5) and out.dtype == torch.float32
     torch.testing.assert_close(out, _reference(mlp, x), rtol=1e-5, atol=1e-6)
     for a, b in zip(_grads(mlp, x, ReluMLP.__call__), _grads(mlp, x, _reference)):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # float32 sums in another order
 
 
 def test_gradcheck_in_float64():
