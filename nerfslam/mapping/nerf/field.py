@@ -3,8 +3,9 @@
 direction through spherical harmonics, as in Instant-NGP (64-wide MLPs).
 
 The MLPs compute in bfloat16 by default (:class:`~nerfslam.mapping.nerf.mlp.ReluMLP`): on the 2-core
-development CPU that halved their time against float32.  torch.compile saved a further ~15 % of a mapper step's CPU time there, but a
-cold compile took 20-100 s, more than a 120 s mapping budget can repay, so the MLPs run eagerly.
+development CPU that halved their time against float32.  torch.compile saved a further ~15 % of a
+mapper step's CPU time there, but a cold compile took 20-100 s, more than a 120 s mapping budget can
+repay, so the MLPs run eagerly.
 """
 
 from __future__ import annotations

@@ -109,7 +109,7 @@ class NeRFMapperConfig(ComponentConfig):
     sh_degree: int = 4
     """Spherical-harmonics degree of the view-direction encoding (degree**2 coefficients)."""
     mlp_precision: Literal["bfloat16", "float32"] = "bfloat16"
-    """``bfloat16`` (autocast) or ``float32`` for the MLPs."""
+    """The dtype the MLPs compute in: ``bfloat16`` (parameters stay float32) or ``float32``."""
     min_sample_weight: float = 1e-4
     """Samples whose rendering weight is below this skip the colour MLP (their colour counts as 0,
     changing a pixel by at most samples x this); 0 evaluates every sample's colour."""

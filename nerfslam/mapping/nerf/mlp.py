@@ -1,8 +1,9 @@
 """The field's small ReLU MLPs, with a hand-written backward in the compute dtype.
 
-Under autocast, PyTorch's own ``Linear -> ReLU`` stack spent about a third of its time outside the
-matrix products on the 2-core CPU (torch 2.13, bfloat16): the out-of-place ReLU (4x slower than in
-place) and dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
+Under bfloat16 autocast, PyTorch's own ``Linear -> ReLU`` stack spent much of a mapper step outside
+the matrix products on the 2-core CPU (torch 2.13; one thread, 4096 rays x 48 samples: 36 ms in the
+out-of-place ReLU, 4x slower than in place, and 17 ms in its backward, against ~100 ms of products),
+plus dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
 parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
 modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, activations
 rectified in place and kept for the backward.
