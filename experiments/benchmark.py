@@ -152,6 +152,8 @@ def bench_hashgrid(args: argparse.Namespace) -> dict:
 MAPPER_VARIANTS = {
     "fused": dict(hashgrid_implementation="fused"),
     "fused_float32_mlp": dict(hashgrid_implementation="fused", mlp_precision="float32"),
+    # Pose refinement adds the hash grid's point gradient (about one more forward) and the poses' Adam.
+    "fused_refine_poses": dict(hashgrid_implementation="fused", refine_poses=True),
     "plain": dict(hashgrid_implementation="plain"),
 }
 """Mapper configurations timed side by side (stratified samples, HASHGRID_CONFIG; bfloat16 MLPs
