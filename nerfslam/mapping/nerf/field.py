@@ -126,7 +126,7 @@ class RadianceField(nn.Module):
                 raise ValueError(f"RadianceField: {geo.shape[0]} samples do not split evenly over {rays} rays")
             ray_indices = torch.arange(rays, device=geo.device).repeat_interleave(geo.shape[0] // max(rays, 1))
         with torch.no_grad():
-            sh = spherical_harmonics(directions.detach(), self.sh_degree).index_select(0, ray_indices)
+            sh = spherical_harmonics(directions, self.sh_degree).index_select(0, ray_indices)
         return torch.sigmoid(self.color_mlp(torch.cat([sh.to(geo.dtype), geo], dim=-1)).float())
 
     def forward(

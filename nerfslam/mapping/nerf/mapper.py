@@ -21,7 +21,6 @@ import torch
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.memory import keep_freed_memory
 from nerfslam.mapping.base import Render
 from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
@@ -36,6 +35,7 @@ from nerfslam.mapping.nerf.rendering import (
     render_weights_packed,
 )
 from nerfslam.mapping.nerf.sampling import depth_guided_samples, ray_box_intersection, stratified_samples
+from nerfslam.memory import keep_freed_memory
 from nerfslam.tracking.packet import KeyframePacket
 
 SAMPLERS = ("stratified", "occupancy")
