@@ -6,13 +6,32 @@ out-of-place ReLU, 4x slower than in place, and 17 ms in its backward, against ~
 plus dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
 parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
 modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, activations
-rectified in place and kept for the backward.
+rectified in place and kept for the backward.  On CPU each layer is oneDNN's linear with the bias and
+ReLU fused into the product (the op torch.compile emits; :func:`linear`): ``addmm`` first copies
+the broadcast bias into its output, and ReLU then passes over it again (7.8 against 10.7 ms for a
+(196608, 64) x (64, 64) bf16 layer, one thread).
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+
+def _onednn_serves(x: torch.Tensor) -> bool:
+    """Whether oneDNN's fused linear runs ``x``'s device and dtype."""
+    if x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    return x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
+    """``x (N, in) @ weight.T + bias``, rectified when ``relu``; ``weight (out, in)``, ``bias (out,)``,
+    all of one dtype.  Returns ``(N, out)``."""
+    if _onednn_serves(x):
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
+    out = torch.addmm(bias, x, weight.t())
+    return out.relu_() if relu else out
 
 
 class _ReluMLPFunction(torch.autograd.Function):
@@ -26,9 +45,9 @@ class _ReluMLPFunction(torch.autograd.Function):
         biases = [b.to(dtype) for b in params[1::2]]
         inputs = [x.to(dtype)]
         for i, (w, b) in enumerate(zip(weights, biases)):
-            out = torch.addmm(b, inputs[-1], w.t())
+            out = linear(inputs[-1], w, b, relu=i < len(weights) - 1)
             if i < len(weights) - 1:
-                inputs.append(out.relu_())
+                inputs.append(out)
         ctx.save_for_backward(*inputs, *weights)
         ctx.x_dtype = x.dtype
         ctx.param_dtypes = [p.dtype for p in params]
@@ -49,8 +68,8 @@ class _ReluMLPFunction(torch.autograd.Function):
             param_grads[2 * i + 1] = (ones @ grad)[0].to(ctx.param_dtypes[2 * i + 1])
             if i > 0 or ctx.needs_input_grad[0]:
                 grad = grad @ weights[i]
-                if i > 0:  # through the ReLU that made inputs[i]
-                    grad = torch.ops.aten.threshold_backward(grad, inputs[i], 0)
+                if i > 0:  # through the ReLU that made inputs[i]; in place: 2.4 against 3-15 ms out of place
+                    grad = torch.ops.aten.threshold_backward.grad_input(grad, inputs[i], 0, grad_input=grad)
         grad_x = grad.to(ctx.x_dtype) if ctx.needs_input_grad[0] else None
         return (grad_x, None, *param_grads)
 

@@ -2,7 +2,8 @@ import pytest
 import torch
 from torch import nn
 
-from nerfslam.mapping.nerf.mlp import ReluMLP
+from nerfslam.mapping.nerf import mlp as mlp_module
+from nerfslam.mapping.nerf.mlp import ReluMLP, linear
 
 
 def _reference(mlp: ReluMLP, x: torch.Tensor) -> torch.Tensor:
@@ -58,3 +59,18 @@ def test_no_input_gradient_unless_asked():
     mlp = ReluMLP(3, 4, 1, 2)
     mlp(torch.randn(5, 3)).sum().backward()
     assert all(p.grad is not None for p in mlp.parameters())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("relu", [False, True])
+def test_fused_linear_equals_addmm(dtype, relu, monkeypatch):
+    torch.manual_seed(3)
+    x, w, b = torch.randn(300, 31).to(dtype), torch.randn(64, 31).to(dtype), torch.randn(64).to(dtype)
+    if not mlp_module._onednn_serves(x):
+        pytest.skip(f"oneDNN does not serve {dtype} here")
+    fused = linear(x, w, b, relu)
+    monkeypatch.setattr(mlp_module, "_onednn_serves", lambda x: False)
+    reference = linear(x, w, b, relu)
+    assert fused.dtype == reference.dtype == dtype and (not relu or bool((fused >= 0).all()))
+    tolerance = 1e-5 if dtype == torch.float32 else 1e-2
+    torch.testing.assert_close(fused.float(), reference.float(), rtol=tolerance, atol=tolerance * 10)
