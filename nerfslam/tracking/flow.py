@@ -1,12 +1,14 @@
 """Dense optical flow between keyframes, with per-pixel confidence, at the BA resolution.
 
 The classical stand-in for DROID-SLAM's learned flow: OpenCV's DIS estimator on grey images (at most
-``max_width`` wide), then area-averaged onto the BA grid.  Confidence is the product of
+``max_width`` wide), then averaged onto the BA grid with the confidences as weights.  Confidence is
+the product of
 
 - forward-backward consistency, ``exp(-|f_ab(x) + f_ba(x + f_ab(x))|^2 / (2 sigma^2))``: occluded or
   mismatched pixels do not map back to where they came from;
-- local texture, ``g / (g + tau^2)`` with ``g`` the box-filtered squared gradient magnitude:
-  flow in untextured regions is interpolated by DIS, not measured;
+- local texture, ``g / (g + tau^2)`` with ``g`` twice the smaller eigenvalue of the box-filtered
+  structure tensor: flow in untextured regions is interpolated by DIS, not measured, and along a
+  straight edge only its component across the edge is;
 - a zero where the target leaves the image.
 
 Any object with the :class:`FlowEstimator` methods (e.g. a RAFT-style network) can replace it.
@@ -40,8 +42,8 @@ class FlowConfig:
     fb_sigma_px: float = 0.5
     """Forward-backward error (flow-resolution pixels) at which the confidence falls to exp(-1/2)."""
     texture_tau: float = 0.12
-    """Gradient magnitude (intensity per pixel, intensities in [0, 1]) at which the texture
-    confidence is one half."""
+    """Gradient magnitude (intensity per pixel, intensities in [0, 1]) in the weaker of the structure
+    tensor's two directions at which the texture confidence is one half."""
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
@@ -113,12 +115,15 @@ def forward_backward_error(flow_ab: np.ndarray, flow_ba: np.ndarray) -> tuple[np
 
 
 def texture_confidence(gray: np.ndarray, tau: float) -> np.ndarray:
-    """``g / (g + tau^2)`` with ``g`` the 5x5 box mean of the squared Sobel gradient of ``gray (H, W)``
-    uint8 (intensities scaled to [0, 1]); ``(H, W)`` float32."""
+    """``g / (g + tau^2)`` with ``g`` twice the smaller eigenvalue of the 5x5 box-filtered structure
+    tensor of ``gray (H, W)`` uint8 (Sobel gradients, intensities scaled to [0, 1]); ``(H, W)``
+    float32.  The smaller eigenvalue, not the gradient energy: along a straight edge only the flow
+    across it is measured (the aperture problem), so an edge is as unreliable as a flat region."""
     image = gray.astype(np.float32) / 255.0
     gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    energy = cv2.blur(gx * gx + gy * gy, (5, 5))
+    jxx, jyy, jxy = (cv2.blur(g, (5, 5)) for g in (gx * gx, gy * gy, gx * gy))
+    energy = np.maximum(jxx + jyy - np.sqrt((jxx - jyy) ** 2 + 4.0 * jxy * jxy), 0.0)
     return energy / (energy + tau * tau)
 
 
@@ -163,9 +168,20 @@ class DISFlow:
         for fwd, bwd, source in ((flow_ab, flow_ba, a), (flow_ba, flow_ab, b)):
             error, inside = forward_backward_error(fwd, bwd)
             confidences.append(np.exp(-(error**2) / sigma2) * source.texture * inside)
-        return FlowPair(
-            self._to_ba(flow_ab, vector=True),
-            self._to_ba(flow_ba, vector=True),
-            self._to_ba(confidences[0].astype(np.float32), vector=False),
-            self._to_ba(confidences[1].astype(np.float32), vector=False),
+        (flow_ab, conf_ab), (flow_ba, conf_ba) = (
+            self._confident_to_ba(flow, conf) for flow, conf in zip((flow_ab, flow_ba), confidences)
         )
+        return FlowPair(flow_ab, flow_ba, conf_ab, conf_ba)
+
+    def _confident_to_ba(self, flow: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flow ``(h, w, 2)`` and its confidence ``(h, w)`` at flow resolution onto the BA grid: the
+        confidence area-averaged, the flow averaged with the confidences as weights (a BA pixel
+        straddling an occlusion or an untextured patch takes the flow of its reliable part); the plain
+        average where no part is reliable (its confidence is zero anyway)."""
+        conf = conf.astype(np.float32)
+        mean_conf = self._to_ba(conf, vector=False)
+        weighted = self._to_ba(flow * conf[..., None], vector=True)
+        ok = mean_conf > 1e-6
+        plain = self._to_ba(flow, vector=True)
+        mean_flow = np.where(ok[..., None], weighted / np.where(ok, mean_conf, 1.0)[..., None], plain)
+        return mean_flow, mean_conf

@@ -27,8 +27,10 @@ def test_shift_recovered_on_ba_grid():
     assert np.median(pair.flow_ab[inner][..., 0]) == pytest.approx(1.0, abs=0.05)
     assert np.median(pair.flow_ba[inner][..., 0]) == pytest.approx(-1.0, abs=0.05)
     assert abs(np.median(pair.flow_ab[inner][..., 1])) < 0.05
-    assert np.median(pair.conf_ab[inner]) > 0.5
-    assert np.allclose(flow.forward(flow.prepare(a), flow.prepare(b)), pair.flow_ab)
+    # The smooth texture's weaker structure-tensor direction holds it to a moderate confidence.
+    assert np.median(pair.conf_ab[inner]) > 0.2
+    # The keyframe test's flow is the plain block average, the pair's the confidence-weighted one.
+    assert np.allclose(flow.forward(flow.prepare(a), flow.prepare(b))[inner], pair.flow_ab[inner], atol=0.05)
 
 
 def test_confidence_drops_where_forward_backward_disagree():
@@ -62,11 +64,14 @@ def test_forward_backward_error_of_consistent_and_inconsistent_flow():
     assert np.allclose(error[5:10, 8:18], 3.0, atol=1e-5)
 
 
-def test_texture_confidence_zero_on_flat_and_high_on_texture():
+def test_texture_confidence_zero_on_flat_and_edges_high_on_texture():
     flat = np.full((20, 20), 128, np.uint8)
     assert np.allclose(texture_confidence(flat, 0.03), 0.0)
-    stripes = ((np.arange(20) // 2 % 2) * 255).astype(np.uint8)[None].repeat(20, 0)
-    assert texture_confidence(stripes, 0.03)[5:15, 5:15].min() > 0.9
+    # Stripes fix only the flow across them (the aperture problem): no confidence.
+    stripes = (np.arange(20) // 2 % 2).astype(np.uint8)[None].repeat(20, 0)
+    assert np.allclose(texture_confidence(stripes * 255, 0.03), 0.0)
+    checkers = (stripes ^ stripes.T) * 255
+    assert texture_confidence(checkers, 0.03)[5:15, 5:15].min() > 0.9
 
 
 def test_bad_preset_is_rejected():
