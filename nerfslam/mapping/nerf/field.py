@@ -108,7 +108,7 @@ class RadianceField(nn.Module):
     def density_and_features(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Density ``(N,)`` (float32) and geometric features ``(N, geo_feature_dim)`` (the MLP dtype)
         at world ``points (N, 3)``."""
-        out = self.density_mlp(self.grid(self.to_unit_cube(points)))
+        out = self.density_mlp(self.grid(self.to_unit_cube(points), dtype=self.density_mlp.dtype))
         return truncated_exp(out[:, 0].float()), out[:, 1:]
 
     def density(self, points: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,9 @@ Two implementations compute the same function:
 - ``plain``: the straightforward PyTorch formulation; the reference, and the path on devices the fused
   kernel does not serve (CUDA) and for other dtypes.
 - ``fused``: the CPU kernel of :mod:`nerfslam.mapping.nerf.hashgrid_fused` (hash, gather and weight in
-  one pass; recomputing, atomic-free backward), float32 and float64.
+  one pass; recomputing, atomic-free backward), float32 and float64 tables; from a float32 table it
+  also writes bfloat16 features directly (what the field's MLPs read: no cast of the features or of
+  their gradient, and half the memory for the level passes to stride through).
 
 Gradients flow to the table and, on both paths, to the points (d features / d points, used when ray
 samples depend on refined poses); a coordinate outside [0, 1] is clamped and gets zero gradient.
@@ -121,16 +123,21 @@ class HashGrid(nn.Module):
     def _kernel_serves_table(self) -> bool:
         return self.table.device.type == "cpu" and self.table.dtype in hashgrid_fused.KERNEL_DTYPES
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """``points (N, 3)`` -> ``features (N, num_levels * features_per_level)`` in the table's dtype."""
+    def forward(self, points: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """``points (N, 3)`` -> ``features (N, num_levels * features_per_level)`` in ``dtype`` (default
+        the table's; the fused kernel writes bfloat16 from a float32 table itself)."""
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"HashGrid expects points of shape (N, 3), got {tuple(points.shape)}")
         if not points.is_floating_point():
             raise ValueError(f"HashGrid expects floating-point points, got {points.dtype}")
         # Positions need at least float32: a bfloat16 x * 2048 would be off by several cells.
         points = points.to(device=self.table.device, dtype=torch.promote_types(self.table.dtype, torch.float32))
+        dtype = dtype or self.table.dtype
         if self.fused_active:
-            return hashgrid_fused.FusedHashEncoding.apply(points.contiguous(), self.table.contiguous(), self._layout)
+            kernel_dtype = dtype if (self.table.dtype, dtype) in hashgrid_fused.KERNEL_SUFFIXES else None
+            features = hashgrid_fused.FusedHashEncoding.apply(points.contiguous(), self.table.contiguous(),
+                                                              self._layout, kernel_dtype)
+            return features.to(dtype)
         if self.implementation == "fused":
             raise RuntimeError(f"HashGrid implementation='fused' serves float32/float64 CPU tables, got a "
                                f"{self.table.dtype} table on {self.table.device}; use 'auto' or 'plain'")
@@ -139,7 +146,7 @@ class HashGrid(nn.Module):
                           "using the plain PyTorch path, which is several times slower", RuntimeWarning,
                           stacklevel=2)
             self._warned = True
-        return self._plain(points)
+        return self._plain(points).to(dtype)
 
     def _plain(self, points: torch.Tensor) -> torch.Tensor:
         """The reference formulation: per level, all 8 corner rows and weights as ``(N, 8)`` tensors."""

@@ -35,11 +35,18 @@ loadable on all of them, and gathers bound by memory gain little from wider vect
 KERNEL_DTYPES = (torch.float32, torch.float64)
 """Table/point dtypes the kernel is built for."""
 
+KERNEL_SUFFIXES = {
+    (torch.float32, torch.float32): "f32",
+    (torch.float64, torch.float64): "f64",
+    (torch.float32, torch.bfloat16): "f32_bf16",
+}
+"""Kernel name suffix of each (table dtype, features dtype): features in the table's dtype, or bfloat16
+from a float32 table (rounded to nearest, ties to even, as torch rounds)."""
+
 GRAIN = 2**16
 """Point-levels per thread: smaller calls run on fewer threads, since waking and joining a thread costs
 more than it saves there (milliseconds on a loaded machine)."""
 
-_SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
 _lock = threading.Lock()
 _state: dict[str, object] = {}
 
@@ -89,7 +96,7 @@ def _build_cached(compiler: str) -> Path:
 def _declare(lib: ctypes.CDLL) -> None:
     ptr, i64, c_int = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
     # points/table/grad, resolution, offset, dense, n, num_levels, F, num_threads, result
-    for suffix in _SUFFIX.values():
+    for suffix in KERNEL_SUFFIXES.values():
         for kind, num_arrays in (("forward", 5), ("backward_table", 5), ("backward_points", 6)):
             # getattr caches the function object; lib[name] would return a fresh, undeclared one.
             fn = getattr(lib, f"hashgrid_{kind}_{suffix}")
@@ -148,13 +155,13 @@ def _threads(n: int, num_levels: int) -> int:
     return max(1, min(torch.get_num_threads(), num_levels, n * num_levels // GRAIN))
 
 
-def _call(kind: str, dtype: torch.dtype, *tensors: torch.Tensor, layout: LevelLayout, n: int, features: int,
-          result: torch.Tensor, num_threads: int) -> None:
+def _call(kind: str, dtypes: tuple[torch.dtype, torch.dtype], *tensors: torch.Tensor, layout: LevelLayout, n: int,
+          features: int, result: torch.Tensor, num_threads: int) -> None:
     lib = load_kernel()
     if lib is None:
         raise RuntimeError(f"fused hash-grid kernel unavailable: {kernel_error()}")
     num_levels = layout.resolution.numel()
-    fn = getattr(lib, f"hashgrid_{kind}_{_SUFFIX[dtype]}")
+    fn = getattr(lib, f"hashgrid_{kind}_{KERNEL_SUFFIXES[dtypes]}")
     fn(*(t.data_ptr() for t in tensors), layout.resolution.data_ptr(), layout.offset.data_ptr(),
        layout.dense.data_ptr(), n, num_levels, features, num_threads, result.data_ptr())
 
@@ -162,28 +169,33 @@ def _call(kind: str, dtype: torch.dtype, *tensors: torch.Tensor, layout: LevelLa
 class FusedHashEncoding(torch.autograd.Function):
     """``points (N, 3)``, ``table (rows, F)`` -> ``features (N, L * F)``, CPU, float32 or float64.
 
-    Both inputs must be contiguous and of the same dtype.  The backward saves only the points (and a
+    Both inputs must be contiguous and of the same dtype.  The features are in ``out_dtype`` (``None``:
+    the table's; see :data:`KERNEL_SUFFIXES` for the pairs served), and so must be their gradient.  The
+    backward saves only the points (and a
     reference to the table) and recomputes corners and weights; the point gradient is computed only
     when the points require it (it costs about one more forward).  Not twice differentiable.
     """
 
     @staticmethod
-    def forward(ctx, points: torch.Tensor, table: torch.Tensor, layout: LevelLayout) -> torch.Tensor:
+    def forward(ctx, points: torch.Tensor, table: torch.Tensor, layout: LevelLayout,
+                out_dtype: torch.dtype | None = None) -> torch.Tensor:
+        dtypes = (table.dtype, out_dtype or table.dtype)
         # The kernel reads raw memory: anything else would be read as garbage, so refuse it here.
         if not (points.device.type == table.device.type == "cpu" and points.dtype == table.dtype
-                and table.dtype in KERNEL_DTYPES and points.is_contiguous() and table.is_contiguous()
+                and dtypes in KERNEL_SUFFIXES and points.is_contiguous() and table.is_contiguous()
                 and points.ndim == 2 and points.shape[1] == 3 and table.ndim == 2
                 and table.shape[0] == int(layout.offset[-1])):
             raise ValueError(f"FusedHashEncoding needs contiguous CPU points (N, 3) and table "
-                             f"({int(layout.offset[-1])}, F) of one dtype in {KERNEL_DTYPES}, got points "
-                             f"{tuple(points.shape)} {points.dtype} on {points.device} and table "
-                             f"{tuple(table.shape)} {table.dtype} on {table.device}")
+                             f"({int(layout.offset[-1])}, F) of one dtype in {KERNEL_DTYPES}, features in "
+                             f"that dtype or bfloat16 from float32, got points {tuple(points.shape)} "
+                             f"{points.dtype} on {points.device}, table {tuple(table.shape)} {table.dtype} "
+                             f"on {table.device} and features in {dtypes[1]}")
         n, features, num_levels = points.shape[0], table.shape[1], layout.resolution.numel()
-        out = torch.empty(n, num_levels * features, dtype=table.dtype)
-        _call("forward", table.dtype, points, table, layout=layout, n=n, features=features, result=out,
+        out = torch.empty(n, num_levels * features, dtype=dtypes[1])
+        _call("forward", dtypes, points, table, layout=layout, n=n, features=features, result=out,
               num_threads=_threads(n, num_levels))
         ctx.save_for_backward(points, table)
-        ctx.layout = layout
+        ctx.layout, ctx.dtypes = layout, dtypes
         return out
 
     @staticmethod
@@ -192,16 +204,16 @@ class FusedHashEncoding(torch.autograd.Function):
         points, table = ctx.saved_tensors
         layout: LevelLayout = ctx.layout
         n, features, num_levels = points.shape[0], table.shape[1], layout.resolution.numel()
-        grad_features = grad_features.to(table.dtype).contiguous()
+        grad_features = grad_features.to(ctx.dtypes[1]).contiguous()
         grad_points = grad_table = None
         num_threads = _threads(n, num_levels)
         if ctx.needs_input_grad[1]:
             grad_table = torch.empty_like(table)  # the kernel zeroes it, level by level
-            _call("backward_table", table.dtype, points, grad_features, layout=layout, n=n, features=features,
+            _call("backward_table", ctx.dtypes, points, grad_features, layout=layout, n=n, features=features,
                   result=grad_table, num_threads=num_threads)
         if ctx.needs_input_grad[0]:
             partial = torch.zeros(num_threads, n, 3, dtype=table.dtype)
-            _call("backward_points", table.dtype, points, table, grad_features, layout=layout, n=n,
+            _call("backward_points", ctx.dtypes, points, table, grad_features, layout=layout, n=n,
                   features=features, result=partial, num_threads=num_threads)
             grad_points = partial.sum(0)
-        return grad_points, grad_table, None
+        return grad_points, grad_table, None, None

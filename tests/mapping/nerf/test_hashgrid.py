@@ -229,3 +229,33 @@ def test_fused_function_refuses_what_the_kernel_cannot_read():
         FusedHashEncoding.apply(torch.rand(5, 3, dtype=torch.float64), grid.table, grid._layout)
     with pytest.raises(ValueError, match="FusedHashEncoding needs"):
         FusedHashEncoding.apply(torch.rand(3, 5).t(), grid.table, grid._layout)  # not contiguous
+    with pytest.raises(ValueError, match="FusedHashEncoding needs"):  # bfloat16 features need a float32 table
+        FusedHashEncoding.apply(torch.rand(5, 3, dtype=torch.float64), grid.table.double(), grid._layout,
+                                torch.bfloat16)
+
+
+@needs_kernel
+def test_bfloat16_features_are_the_rounded_float32_ones_and_give_the_same_gradients():
+    fused, _ = pair(**SMALL)
+    points = sample_points(2000)
+    points[0] = float("nan")
+    grad_out = torch.randn(points.shape[0], fused.output_dim, generator=torch.Generator().manual_seed(3))
+    grad_out = grad_out.to(torch.bfloat16)
+    f32_val, f32_table, f32_points = values_and_grads(fused, points, grad_out.float())
+    fused.table.grad = None
+    points = points.clone().requires_grad_(True)
+    features = fused(points, dtype=torch.bfloat16)
+    (features.float() * grad_out.float()).sum().backward()
+    assert features.dtype == torch.bfloat16 and bool(features[0].isnan().all())
+    # Bit for bit: the kernel rounds as torch does, and reads the bfloat16 gradient exactly.
+    assert torch.equal(features[1:], f32_val[1:].to(torch.bfloat16))
+    torch.testing.assert_close(fused.table.grad, f32_table, rtol=0, atol=0, equal_nan=True)  # NaN at point 0's rows
+    torch.testing.assert_close(points.grad, f32_points, rtol=0, atol=0, equal_nan=True)
+
+
+def test_plain_path_casts_to_the_asked_dtype():
+    grid = HashGrid(**SMALL, implementation="plain")
+    points = torch.rand(7, 3)
+    features = grid(points, dtype=torch.bfloat16)
+    assert features.dtype == torch.bfloat16
+    assert torch.equal(features, grid(points).to(torch.bfloat16))

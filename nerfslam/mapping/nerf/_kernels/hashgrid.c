@@ -12,7 +12,12 @@
  * Threads: the table passes run one level per task, so every task owns a disjoint slice of the table
  * (no atomics in the backward) and that slice stays in the last-level cache while all points visit
  * it.  Levels are handed out finest first (they are the slowest: random reads into the largest
- * slices).  A task's result does not depend on the thread count, so neither does the table gradient. */
+ * slices).  A task's result does not depend on the thread count, so neither does the table gradient.
+ *
+ * Each table type T comes with the type G of out and grad_out: T itself, or for float tables also
+ * bfloat16 (uint16_t bits), which the MLPs compute in.  Rounding to bfloat16 here (to nearest, ties
+ * to even, as torch does) saves the cast of the features and of their gradient, and halves the
+ * memory the level passes stride through. */
 #include <stdint.h>
 #include <string.h>
 #ifdef _OPENMP
@@ -49,8 +54,24 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
     return lv;
 }
 
-/* Generates the kernels for one floating-point type. */
-#define HASHGRID_KERNELS(T, SUFFIX)                                                                        \
+INLINE float bf16_to_f32(uint16_t h) {
+    uint32_t bits = (uint32_t)h << 16;
+    float f;
+    memcpy(&f, &bits, sizeof f);
+    return f;
+}
+
+INLINE uint16_t f32_to_bf16(float f) {
+    uint32_t bits;
+    memcpy(&bits, &f, sizeof bits);
+    if ((bits & 0x7fffffffu) > 0x7f800000u) return 0x7fc0; /* NaN */
+    return (uint16_t)((bits + 0x7fffu + ((bits >> 16) & 1u)) >> 16);
+}
+
+#define AS_IS(x) (x)
+
+/* Generates the kernels for table type T with out/grad_out type G, read by LOAD and written by STORE. */
+#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX)                                                        \
     INLINE T clamp01_##SUFFIX(T v) { return v < (T)0 ? (T)0 : (v > (T)1 ? (T)1 : v); }                     \
                                                                                                            \
     /* Cell corner index along one axis and the fraction within the cell.  NaN maps to corner 0 and        \
@@ -101,7 +122,7 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
     }                                                                                                      \
                                                                                                            \
     /* F is a parameter so that the call with the literal 2 is specialised by inlining. */                 \
-    INLINE void forward_level_##SUFFIX(const T *points, const T *table, T *out, int64_t n, int64_t l,      \
+    INLINE void forward_level_##SUFFIX(const T *points, const T *table, G *out, int64_t n, int64_t l,      \
                                        int64_t num_levels, const level_t *lv, const int64_t F) {           \
         for (int64_t i = 0; i < n; i++) {                                                                  \
             int64_t row[8];                                                                                \
@@ -109,18 +130,18 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
             prefetch_##SUFFIX(points, n, i, lv, table, F, 0);                                              \
             corners_##SUFFIX(points + 3 * i, lv, row, frac);                                               \
             weights_##SUFFIX(frac, w);                                                                     \
-            T *o = out + (i * num_levels + l) * F;                                                         \
+            G *o = out + (i * num_levels + l) * F;                                                         \
             for (int64_t f = 0; f < F; f++) {                                                              \
                 T acc = 0;                                                                                 \
                 for (int c = 0; c < 8; c++) acc += w[c] * table[row[c] * F + f];                           \
-                o[f] = acc;                                                                                \
+                o[f] = STORE(acc);                                                                         \
             }                                                                                              \
         }                                                                                                  \
     }                                                                                                      \
                                                                                                            \
     void hashgrid_forward_##SUFFIX(const T *points, const T *table, const int64_t *resolution,             \
                                    const int64_t *offset, const uint8_t *dense, int64_t n,                 \
-                                   int64_t num_levels, int64_t F, int num_threads, T *out) {               \
+                                   int64_t num_levels, int64_t F, int num_threads, G *out) {               \
         _Pragma("omp parallel for schedule(dynamic, 1) num_threads(num_threads)")                          \
         for (int64_t j = 0; j < num_levels; j++) {                                                         \
             int64_t l = num_levels - 1 - j;                                                                \
@@ -130,7 +151,7 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
         }                                                                                                  \
     }                                                                                                      \
                                                                                                            \
-    INLINE void backward_level_##SUFFIX(const T *points, const T *grad_out, T *grad_table, int64_t n,      \
+    INLINE void backward_level_##SUFFIX(const T *points, const G *grad_out, T *grad_table, int64_t n,      \
                                         int64_t l, int64_t num_levels, const level_t *lv,                  \
                                         const int64_t F) {                                                 \
         for (int64_t i = 0; i < n; i++) {                                                                  \
@@ -139,14 +160,14 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
             prefetch_##SUFFIX(points, n, i, lv, grad_table, F, 1);                                         \
             corners_##SUFFIX(points + 3 * i, lv, row, frac);                                               \
             weights_##SUFFIX(frac, w);                                                                     \
-            const T *g = grad_out + (i * num_levels + l) * F;                                              \
+            const G *g = grad_out + (i * num_levels + l) * F;                                              \
             for (int c = 0; c < 8; c++)                                                                    \
-                for (int64_t f = 0; f < F; f++) grad_table[row[c] * F + f] += w[c] * g[f];                 \
+                for (int64_t f = 0; f < F; f++) grad_table[row[c] * F + f] += w[c] * (T)LOAD(g[f]);        \
         }                                                                                                  \
     }                                                                                                      \
                                                                                                            \
     /* Writes d loss / d table into grad_table (rows, F); each level task zeroes its own slice first. */   \
-    void hashgrid_backward_table_##SUFFIX(const T *points, const T *grad_out,                              \
+    void hashgrid_backward_table_##SUFFIX(const T *points, const G *grad_out,                              \
                                           const int64_t *resolution, const int64_t *offset,                \
                                           const uint8_t *dense, int64_t n, int64_t num_levels,             \
                                           int64_t F, int num_threads, T *grad_table) {                     \
@@ -161,7 +182,7 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
     }                                                                                                      \
                                                                                                            \
     INLINE void backward_points_level_##SUFFIX(                                                            \
-        const T *points, const T *table, const T *grad_out, T *grad_points, int64_t n, int64_t l,          \
+        const T *points, const T *table, const G *grad_out, T *grad_points, int64_t n, int64_t l,          \
         int64_t num_levels, const level_t *lv, const int64_t F) {                                          \
         for (int64_t i = 0; i < n; i++) {                                                                  \
             const T *p = points + 3 * i;                                                                   \
@@ -171,12 +192,12 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
             corners_##SUFFIX(p, lv, row, frac);                                                            \
             T gx[2] = {(T)1 - frac[0], frac[0]}, gy[2] = {(T)1 - frac[1], frac[1]};                        \
             T gz[2] = {(T)1 - frac[2], frac[2]}, sign[2] = {(T)-1, (T)1};                                  \
-            const T *g = grad_out + (i * num_levels + l) * F;                                              \
+            const G *g = grad_out + (i * num_levels + l) * F;                                              \
             T d[3] = {0, 0, 0};                                                                            \
             for (int c = 0; c < 8; c++) {                                                                  \
                 int bx = c & 1, by = (c >> 1) & 1, bz = c >> 2;                                            \
                 T gv = 0;                                                                                  \
-                for (int64_t f = 0; f < F; f++) gv += g[f] * table[row[c] * F + f];                        \
+                for (int64_t f = 0; f < F; f++) gv += (T)LOAD(g[f]) * table[row[c] * F + f];              \
                 d[0] += sign[bx] * gy[by] * gz[bz] * gv;                                                   \
                 d[1] += gx[bx] * sign[by] * gz[bz] * gv;                                                   \
                 d[2] += gx[bx] * gy[by] * sign[bz] * gv;                                                   \
@@ -189,7 +210,7 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
                                                                                                            \
     /* Adds d loss / d points into grad_partial (num_threads, N, 3), zeroed by the caller, which sums      \
      * it over threads: level tasks would otherwise race on the same point rows. */                        \
-    void hashgrid_backward_points_##SUFFIX(const T *points, const T *table, const T *grad_out,             \
+    void hashgrid_backward_points_##SUFFIX(const T *points, const T *table, const G *grad_out,             \
                                            const int64_t *resolution, const int64_t *offset,               \
                                            const uint8_t *dense, int64_t n, int64_t num_levels,            \
                                            int64_t F, int num_threads, T *grad_partial) {                  \
@@ -210,5 +231,6 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
         }                                                                                                  \
     }
 
-HASHGRID_KERNELS(float, f32)
-HASHGRID_KERNELS(double, f64)
+HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32)
+HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64)
+HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16)
