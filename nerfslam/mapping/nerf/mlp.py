@@ -14,15 +14,23 @@ the broadcast bias into its output, and ReLU then passes over it again (7.8 agai
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 
 
+@functools.cache
+def _onednn_serves_cpu(dtype: torch.dtype) -> bool:
+    """Whether oneDNN's fused linear runs ``dtype`` on this CPU (asked once per dtype, not per layer)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    return dtype == torch.float32 or (dtype == torch.bfloat16 and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 def _onednn_serves(x: torch.Tensor) -> bool:
     """Whether oneDNN's fused linear runs ``x``'s device and dtype."""
-    if x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
-        return False
-    return x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return x.device.type == "cpu" and _onednn_serves_cpu(x.dtype)
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
