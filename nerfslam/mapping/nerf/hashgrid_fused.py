@@ -27,10 +27,11 @@ import torch
 SOURCE = Path(__file__).with_name("_kernels") / "hashgrid.c"
 """The kernel's C source."""
 
-CFLAGS = (("-O3", "-fopenmp", "-shared", "-fPIC"), ("-O3", "-shared", "-fPIC"))
+CFLAGS = (("-O3", "-ffp-contract=off", "-fopenmp", "-shared", "-fPIC"), ("-O3", "-ffp-contract=off", "-shared", "-fPIC"))
 """Compiler flags, tried in turn: the second builds a single-threaded kernel for compilers without
 OpenMP (Apple's clang).  No ``-march=native``: a cache folder shared by different machines must stay
-loadable on all of them, and gathers bound by memory gain little from wider vector units."""
+loadable on all of them, so the kernel picks its AVX-512 forward at run time.  No fused multiply-adds
+(``-ffp-contract=off``): baseline x86-64 has none, and the vector forward must round as the scalar one."""
 
 KERNEL_DTYPES = (torch.float32, torch.float64)
 """Table/point dtypes the kernel is built for."""
@@ -102,6 +103,7 @@ def _declare(lib: ctypes.CDLL) -> None:
             fn = getattr(lib, f"hashgrid_{kind}_{suffix}")
             fn.argtypes = [ptr] * num_arrays + [i64] * 3 + [c_int, ptr]
             fn.restype = None
+    lib.hashgrid_simd.argtypes, lib.hashgrid_simd.restype = [c_int], c_int
 
 
 def load_kernel() -> ctypes.CDLL | None:
@@ -122,6 +124,16 @@ def load_kernel() -> ctypes.CDLL | None:
             error = str(exc)
         _state["lib"], _state["error"] = lib, error
         return lib
+
+
+def simd(enabled: bool | None = None) -> bool:
+    """Whether the kernel's AVX-512 forward serves float tables with 2 features per level (x86-64 CPUs
+    with AVX-512; bit-identical to the scalar loop); ``enabled`` turns it off or back on first (for
+    tests and benchmarks).  False without a kernel."""
+    lib = load_kernel()
+    if lib is None:
+        return False
+    return bool(lib.hashgrid_simd(-1 if enabled is None else int(enabled)))
 
 
 def kernel_error() -> str | None:

@@ -259,3 +259,26 @@ def test_plain_path_casts_to_the_asked_dtype():
     features = grid(points, dtype=torch.bfloat16)
     assert features.dtype == torch.bfloat16
     assert torch.equal(features, grid(points).to(torch.bfloat16))
+
+
+@pytest.mark.skipif(not hashgrid_fused.simd(), reason="no AVX-512 forward on this CPU")
+@pytest.mark.parametrize("config", [SMALL, {}], ids=["small", "default"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_vector_forward_is_bit_identical_to_the_scalar_loop(config, dtype):
+    fused, _ = pair(**config)
+    with torch.no_grad():  # exact ties between bfloat16 neighbours, one to round down and one up (to even)
+        fused.table[0::2, 0], fused.table[0::2, 1] = 1 + 2**-8, 1 + 3 * 2**-8
+    # The cube's corners first, which read single rows (ties included), then 3015 points: full blocks
+    # of 16 and a scalar tail.
+    points = sample_points(3000).roll(8 + 12 + 3, 0)
+    points[5 + 8, 1] = float("nan")
+    bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16}[dtype]
+    try:
+        features = {}
+        for vector in (True, False):
+            assert hashgrid_fused.simd(vector) == vector
+            features[vector] = fused(points, dtype=dtype).detach()
+    finally:
+        hashgrid_fused.simd(True)
+    assert bool(features[True][13].isnan().all()) and not features[True][14:].isnan().any()
+    assert torch.equal(features[True].view(bits), features[False].view(bits))
