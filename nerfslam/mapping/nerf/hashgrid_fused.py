@@ -127,9 +127,9 @@ def load_kernel() -> ctypes.CDLL | None:
 
 
 def simd(enabled: bool | None = None) -> bool:
-    """Whether the kernel's AVX-512 forward serves float tables with 2 features per level (x86-64 CPUs
-    with AVX-512; bit-identical to the scalar loop); ``enabled`` turns it off or back on first (for
-    tests and benchmarks).  False without a kernel."""
+    """Whether the kernel's AVX-512 forward and point gradient serve float tables with 2 features per
+    level (x86-64 CPUs with AVX-512; bit-identical to the scalar loops); ``enabled`` turns them off or
+    back on first (for tests and benchmarks).  False without a kernel."""
     lib = load_kernel()
     if lib is None:
         return False

@@ -261,24 +261,31 @@ def test_plain_path_casts_to_the_asked_dtype():
     assert torch.equal(features, grid(points).to(torch.bfloat16))
 
 
-@pytest.mark.skipif(not hashgrid_fused.simd(), reason="no AVX-512 forward on this CPU")
+@pytest.mark.skipif(not hashgrid_fused.simd(), reason="no AVX-512 kernels on this CPU")
 @pytest.mark.parametrize("config", [SMALL, {}], ids=["small", "default"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_vector_forward_is_bit_identical_to_the_scalar_loop(config, dtype):
+def test_vector_kernels_are_bit_identical_to_the_scalar_loops(config, dtype):
     fused, _ = pair(**config)
     with torch.no_grad():  # exact ties between bfloat16 neighbours, one to round down and one up (to even)
         fused.table[0::2, 0], fused.table[0::2, 1] = 1 + 2**-8, 1 + 3 * 2**-8
     # The cube's corners first, which read single rows (ties included), then 3015 points: full blocks
-    # of 16 and a scalar tail.
+    # of 16 and a scalar tail, the faces at exactly 0 and 1 and the points outside the cube among them.
     points = sample_points(3000).roll(8 + 12 + 3, 0)
     points[5 + 8, 1] = float("nan")
+    grad_out = torch.randn(points.shape[0], fused.output_dim, generator=torch.Generator().manual_seed(4)).to(dtype)
     bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16}[dtype]
     try:
-        features = {}
+        results = {}
         for vector in (True, False):
             assert hashgrid_fused.simd(vector) == vector
-            features[vector] = fused(points, dtype=dtype).detach()
+            x = points.clone().requires_grad_(True)
+            features = fused(x, dtype=dtype)
+            features.backward(grad_out)
+            results[vector] = features.detach(), x.grad
     finally:
         hashgrid_fused.simd(True)
-    assert bool(features[True][13].isnan().all()) and not features[True][14:].isnan().any()
-    assert torch.equal(features[True].view(bits), features[False].view(bits))
+    (features, point_grad), (scalar_features, scalar_point_grad) = results[True], results[False]
+    assert bool(features[13].isnan().all()) and not features[14:].isnan().any()
+    assert torch.equal(features.view(bits), scalar_features.view(bits))
+    assert point_grad[14:].abs().max() > 1e-2 and (point_grad[20:23] == 0).any()  # clamped outside the cube
+    assert torch.equal(point_grad.view(torch.int32), scalar_point_grad.view(torch.int32))

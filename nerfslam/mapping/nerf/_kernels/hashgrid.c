@@ -19,10 +19,11 @@
  * to even, as torch does) saves the cast of the features and of their gradient, and halves the
  * memory the level passes stride through.
  *
- * On x86-64 CPUs with AVX-512 the forward of float tables with two features per level (the default
- * grid) runs 16 points at a time (forward_level_avx512 below; 23 against 31 ms for 4096 rays x 48
- * samples on two cores), with the same operations in the same order as the scalar loop, so its
- * features are bit-identical to it.  The backward stays scalar: its scatter-add, not the corner
+ * On x86-64 CPUs with AVX-512, float tables with two features per level (the default grid) run the
+ * forward and the point gradient 16 points at a time (forward_level_avx512 and
+ * backward_points_level_avx512 below; forward 23 against 31 ms for 4096 rays x 48 samples on two
+ * cores), with the same operations in the same order as the scalar loops, so their results are
+ * bit-identical to them.  The table backward stays scalar: its scatter-add, not the corner
  * arithmetic, bounds it, and 16-wide corners did not make it faster. */
 #include <stdint.h>
 #include <string.h>
@@ -76,10 +77,11 @@ INLINE uint16_t f32_to_bf16(float f) {
 
 #define AS_IS(x) (x)
 
-/* Generates the kernels for table type T with out/grad_out type G, read by LOAD and written by STORE;
- * SIMD_FORWARD(points, table, out, n, l, num_levels, lv) does a level's forward for a leading run of
- * points when simd_serves() and returns how many (0: none, the scalar loop does all). */
-#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD)                                                        \
+/* Generates the kernels for table type T with out/grad_out type G, read by LOAD and written by STORE.
+ * SIMD_FORWARD(points, table, out, n, l, num_levels, lv) and SIMD_BACKWARD_POINTS(points, table,
+ * grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points when
+ * simd_serves() and return how many (0: none, the scalar loop does all). */
+#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS)                                                        \
     INLINE T clamp01_##SUFFIX(T v) { return v < (T)0 ? (T)0 : (v > (T)1 ? (T)1 : v); }                     \
                                                                                                            \
     /* Cell corner index along one axis and the fraction within the cell.  NaN maps to corner 0 and        \
@@ -226,6 +228,7 @@ INLINE uint16_t f32_to_bf16(float f) {
                                            const int64_t *resolution, const int64_t *offset,               \
                                            const uint8_t *dense, int64_t n, int64_t num_levels,            \
                                            int64_t F, int num_threads, T *grad_partial) {                  \
+        int simd = simd_serves(F, offset[num_levels], num_levels);                                         \
         _Pragma("omp parallel num_threads(num_threads)")                                                   \
         {                                                                                                  \
             T *mine = grad_partial + (int64_t)omp_get_thread_num() * n * 3;                                \
@@ -233,17 +236,21 @@ INLINE uint16_t f32_to_bf16(float f) {
             for (int64_t j = 0; j < num_levels; j++) {                                                     \
                 int64_t l = num_levels - 1 - j;                                                            \
                 level_t lv = make_level(resolution, offset, dense, l);                                     \
+                int64_t done = simd ? SIMD_BACKWARD_POINTS(points, table, grad_out, mine, n, l, num_levels, \
+                                                           &lv) : 0;                                       \
+                const T *rest = points + 3 * done;                                                         \
+                const G *rest_grad = grad_out + done * num_levels * F;                                     \
                 if (F == 2)                                                                                \
-                    backward_points_level_##SUFFIX(points, table, grad_out, mine, n, l, num_levels, &lv,   \
-                                                   2);                                                     \
+                    backward_points_level_##SUFFIX(rest, table, rest_grad, mine + 3 * done, n - done, l,   \
+                                                   num_levels, &lv, 2);                                    \
                 else                                                                                       \
-                    backward_points_level_##SUFFIX(points, table, grad_out, mine, n, l, num_levels, &lv,   \
-                                                   F);                                                     \
+                    backward_points_level_##SUFFIX(rest, table, rest_grad, mine + 3 * done, n - done, l,   \
+                                                   num_levels, &lv, F);                                    \
             }                                                                                              \
         }                                                                                                  \
     }
 
-/* ---- AVX-512 forward (x86-64, GCC or clang; chosen at run time) ---------------------------------- */
+/* ---- AVX-512 forward and point gradient (x86-64, GCC or clang; chosen at run time) ---------------------------------- */
 
 /* Points ahead whose corner rows the vector forward prefetches: a multiple of its 16. */
 #define SIMD_PREFETCH_AHEAD 64
@@ -307,26 +314,36 @@ SIMD_TARGET INLINE __m512i bf16_bits16(__m512 x) {
     return _mm512_mask_mov_epi32(r, nan, _mm512_set1_epi32(0x7fc0));
 }
 
+/* Features 0 and 1 (16 lanes each) of the table rows in row. */
+SIMD_TARGET INLINE void gather16(const float *table, __m512i row, __m512 *f0, __m512 *f1) {
+    const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    /* A row's two features as one double: 8 lanes per gather. */
+    __m512 lo = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_castsi512_si256(row), (const double *)table, 8));
+    __m512 hi = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_extracti64x4_epi64(row, 1), (const double *)table, 8));
+    *f0 = _mm512_permutex2var_ps(lo, even, hi);
+    *f1 = _mm512_permutex2var_ps(lo, _mm512_add_epi32(even, _mm512_set1_epi32(1)), hi);
+}
+
+/* Requests the corner rows of points p[0 .. 16) of this level. */
+SIMD_TARGET INLINE void prefetch16(const float *p, const level_t *lv, const float *table) {
+    __m512i row[8];
+    __m512 unused[3];
+    int32_t rows[16] __attribute__((aligned(64)));
+    corners16(p, lv, row, unused);
+    for (int k = 0; k < 8; k++) {
+        _mm512_store_si512(rows, row[k]);
+        for (int q = 0; q < 16; q++) __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
+    }
+}
+
 /* forward_level_f32 (bf16_out 0, out float) or forward_level_f32_bf16 (1, out uint16_t bits) for
  * F == 2 and the points [0, n - n % 16); returns how many points it did. */
 SIMD_TARGET static int64_t forward_level_avx512(const float *points, const float *table, void *out, int64_t n, int64_t l,
                                                 int64_t num_levels, const level_t *lv, int bf16_out) {
-    /* (feature 0 | feature 1) pairs of lanes 0-7 and 8-15 -> feature 0 of lanes 0-15, feature 1 of lanes 0-15 */
-    const __m512i even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
-    const __m512i odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
     const __m512 one = _mm512_set1_ps(1.0f);
     int64_t blocks = n / 16;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) {
-            __m512i ahead[8];
-            __m512 unused[3];
-            int32_t rows[16] __attribute__((aligned(64)));
-            corners16(points + 3 * (16 * b + SIMD_PREFETCH_AHEAD), lv, ahead, unused);
-            for (int k = 0; k < 8; k++) {
-                _mm512_store_si512(rows, ahead[k]);
-                for (int q = 0; q < 16; q++) __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
-            }
-        }
+        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) prefetch16(points + 3 * (16 * b + SIMD_PREFETCH_AHEAD), lv, table);
         __m512i row[8];
         __m512 f[3];
         corners16(points + 3 * 16 * b, lv, row, f);
@@ -334,12 +351,10 @@ SIMD_TARGET static int64_t forward_level_avx512(const float *points, const float
         __m512 gz[2] = {_mm512_sub_ps(one, f[2]), f[2]};
         __m512 acc0 = _mm512_setzero_ps(), acc1 = _mm512_setzero_ps();
         for (int k = 0; k < 8; k++) {
-            __m512 w = _mm512_mul_ps(_mm512_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]);
-            /* A row's two features as one double: 8 lanes per gather. */
-            __m512 lo = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_castsi512_si256(row[k]), (const double *)table, 8));
-            __m512 hi = _mm512_castpd_ps(_mm512_i32gather_pd(_mm512_extracti64x4_epi64(row[k], 1), (const double *)table, 8));
-            acc0 = _mm512_add_ps(acc0, _mm512_mul_ps(w, _mm512_permutex2var_ps(lo, even, hi)));
-            acc1 = _mm512_add_ps(acc1, _mm512_mul_ps(w, _mm512_permutex2var_ps(lo, odd, hi)));
+            __m512 w = _mm512_mul_ps(_mm512_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]), t0, t1;
+            gather16(table, row[k], &t0, &t1);
+            acc0 = _mm512_add_ps(acc0, _mm512_mul_ps(w, t0));
+            acc1 = _mm512_add_ps(acc1, _mm512_mul_ps(w, t1));
         }
         /* 16 stores of a point's two features: a vector scatter is slower here. */
         int64_t first = (16 * b * num_levels + l) * 2, stride = num_levels * 2;
@@ -357,6 +372,56 @@ SIMD_TARGET static int64_t forward_level_avx512(const float *points, const float
     return 16 * blocks;
 }
 
+/* backward_points_level_f32 (bf16_grad 0, grad_out float) or _f32_bf16 (1, uint16_t bits) for F == 2
+ * and the points [0, n - n % 16); returns how many points it did. */
+SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, const float *table, const void *grad_out,
+                                                        float *grad_points, int64_t n, int64_t l, int64_t num_levels,
+                                                        const level_t *lv, int bf16_grad) {
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    const __m512i out_row = _mm512_mullo_epi32(lane, _mm512_set1_epi32((int)num_levels));
+    const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f), res = _mm512_set1_ps((float)lv->res);
+    const __m512 sign[2] = {_mm512_set1_ps(-1.0f), one};
+    int64_t blocks = n / 16;
+    for (int64_t b = 0; b < blocks; b++) {
+        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) prefetch16(points + 3 * (16 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        __m512i row[8];
+        __m512 f[3], g0, g1;
+        corners16(points + 3 * 16 * b, lv, row, f);
+        int64_t first = (16 * b * num_levels + l) * 2;
+        if (bf16_grad) {
+            __m512i bits = _mm512_i32gather_epi32(out_row, (const int *)((const uint16_t *)grad_out + first), 4);
+            g0 = _mm512_castsi512_ps(_mm512_slli_epi32(bits, 16));
+            g1 = _mm512_castsi512_ps(_mm512_and_si512(bits, _mm512_set1_epi32((int)0xffff0000u)));
+        } else {
+            /* the 16 points' gradient pairs are rows num_levels pairs apart */
+            gather16((const float *)grad_out + first, out_row, &g0, &g1);
+        }
+        __m512 gx[2] = {_mm512_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm512_sub_ps(one, f[1]), f[1]};
+        __m512 gz[2] = {_mm512_sub_ps(one, f[2]), f[2]};
+        __m512 d0 = zero, d1 = zero, d2 = zero;
+        for (int k = 0; k < 8; k++) {
+            int bx = k & 1, by = (k >> 1) & 1, bz = k >> 2;
+            __m512 t0, t1;
+            gather16(table, row[k], &t0, &t1);
+            __m512 gv = _mm512_add_ps(_mm512_add_ps(zero, _mm512_mul_ps(g0, t0)), _mm512_mul_ps(g1, t1));
+            d0 = _mm512_add_ps(d0, _mm512_mul_ps(_mm512_mul_ps(_mm512_mul_ps(sign[bx], gy[by]), gz[bz]), gv));
+            d1 = _mm512_add_ps(d1, _mm512_mul_ps(_mm512_mul_ps(_mm512_mul_ps(gx[bx], sign[by]), gz[bz]), gv));
+            d2 = _mm512_add_ps(d2, _mm512_mul_ps(_mm512_mul_ps(_mm512_mul_ps(gx[bx], gy[by]), sign[bz]), gv));
+        }
+        float d[3][16] __attribute__((aligned(64)));
+        _mm512_store_ps(d[0], _mm512_mul_ps(d0, res));
+        _mm512_store_ps(d[1], _mm512_mul_ps(d1, res));
+        _mm512_store_ps(d[2], _mm512_mul_ps(d2, res));
+        /* As the scalar loop: the clamp passes no gradient outside the cube. */
+        for (int q = 0; q < 16; q++) {
+            const float *p = points + 3 * (16 * b + q);
+            for (int a = 0; a < 3; a++)
+                if (p[a] >= 0.0f && p[a] <= 1.0f) grad_points[3 * (16 * b + q) + a] += d[a][q];
+        }
+    }
+    return 16 * blocks;
+}
+
 /* Whether the vector forward serves this call: asked for, run on AVX-512, two features per level, and
  * every row and output index within its 32-bit lanes. */
 static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) {
@@ -366,12 +431,18 @@ static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) {
     forward_level_avx512(points, table, out, n, l, num_levels, lv, 0)
 #define SIMD_FORWARD_F32_BF16(points, table, out, n, l, num_levels, lv) \
     forward_level_avx512(points, table, out, n, l, num_levels, lv, 1)
+#define SIMD_BACKWARD_POINTS_F32(points, table, grad_out, grad_points, n, l, num_levels, lv) \
+    backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, 0)
+#define SIMD_BACKWARD_POINTS_F32_BF16(points, table, grad_out, grad_points, n, l, num_levels, lv) \
+    backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, 1)
 #else
 static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) { (void)F; (void)rows; (void)num_levels; return 0; }
 #define SIMD_FORWARD_F32(...) 0
 #define SIMD_FORWARD_F32_BF16(...) 0
+#define SIMD_BACKWARD_POINTS_F32(...) 0
+#define SIMD_BACKWARD_POINTS_F32_BF16(...) 0
 #endif
-#define NO_SIMD_FORWARD(...) 0
+#define NO_SIMD(...) 0
 
 /* Turns the vector forward off (0) or back on (1; -1 only asks); returns whether it now serves F == 2
  * calls.  The tests compare both paths. */
@@ -384,6 +455,6 @@ int hashgrid_simd(int request) {
 #endif
 }
 
-HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32)
-HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64, NO_SIMD_FORWARD)
-HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16, SIMD_FORWARD_F32_BF16)
+HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_POINTS_F32)
+HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64, NO_SIMD, NO_SIMD)
+HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16, SIMD_FORWARD_F32_BF16, SIMD_BACKWARD_POINTS_F32_BF16)
