@@ -6,16 +6,6 @@ The variance is floored (``variance_floor``, map units squared) so that a pixel 
 over-confident about (variance ~0, e.g. noise-free ground-truth depth) cannot dominate the batch: with
 the default floor of 1e-4 m^2 a pixel weighs at most as much as one whose depth is known to 1 cm.
 
-The variance is also capped (``relative_sigma_cap``): a pixel weighs at least as much as one whose
-depth is known to that fraction of itself (default 1, i.e. sigma <= D).  A depth no better known
-than that carries no metric information, so a larger variance says only how weakly the tracker
-observed the pixel, not how far off it is: a monocular BA leaves such pixels at their initial
-(propagated) depth with the variance of its damping prior (``ba.depth_prior``: 1 / eta on the inverse
-depth).  With the dense tracker on the default scene half the pixels came out at sigma 8-13 D against
-an error of 9-15 % of D (scale-aligned against ground truth, analysis only); uncapped, the 60 % of
-pixels with the highest variance carried 0.5 % of the weight, and the weighted loss lost to ``raw`` in
-Depth L1.  The cap is scale-free, as a monocular tracker's variance must be read.
-
 ``normalize`` divides the Mahalanobis sum by the sum of the weights ``1 / var`` instead of the pixel
 count, i.e. the weights are rescaled to mean 1 over the batch's valid pixels.  Then ``weighted`` has
 the scale of ``raw`` (they coincide for a constant variance) and the two differ only in how they
@@ -53,12 +43,10 @@ def depth_loss(
     mode: str,
     variance_floor: float = 1e-4,
     normalize: bool = True,
-    relative_sigma_cap: float | None = 1.0,
 ) -> torch.Tensor:
     """Depth term ``L_D`` (Eq. 4): the mean over valid pixels of ``(D - D*)^2`` (``raw``) or of
-    ``(D - D*)^2 / v`` with ``v = min(max(var, variance_floor), (relative_sigma_cap * D)^2)``
-    (``weighted``; divided by the mean of ``1 / v`` when ``normalize``); 0 for ``none`` or when no
-    pixel is valid.
+    ``(D - D*)^2 / max(var, variance_floor)`` (``weighted``; divided by the mean of
+    ``1 / max(var, variance_floor)`` when ``normalize``); 0 for ``none`` or when no pixel is valid.
 
     Args:
         rendered: ``(R,)`` rendered depth ``D*``.
@@ -68,8 +56,6 @@ def depth_loss(
         mode: one of :data:`DEPTH_LOSSES`.
         variance_floor: lower bound on the variance used by ``weighted``.
         normalize: rescale the ``weighted`` weights to mean 1 (see the module docstring).
-        relative_sigma_cap: upper bound on ``weighted``'s standard deviation as a fraction of ``D``
-            (see the module docstring); None leaves the variance uncapped.
     """
     if mode not in DEPTH_LOSSES:
         raise ValueError(f"mapper.depth_loss: unknown depth loss {mode!r}; expected one of {', '.join(DEPTH_LOSSES)}")
@@ -83,8 +69,5 @@ def depth_loss(
     error = (rendered[valid] - target[valid]) ** 2
     if mode == "raw":
         return error.mean()
-    variance = variance[valid].clamp_min(variance_floor)
-    if relative_sigma_cap is not None:
-        variance = torch.minimum(variance, (relative_sigma_cap * target[valid]) ** 2)
-    weights = 1.0 / variance
+    weights = 1.0 / variance[valid].clamp_min(variance_floor)
     return (weights * error).sum() / (weights.sum() if normalize else error.numel())

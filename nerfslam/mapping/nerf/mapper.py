@@ -72,9 +72,6 @@ class NeRFMapperConfig(ComponentConfig):
     """lambda_D of Eq. 3."""
     depth_variance_floor: float = 1e-4
     """Smallest depth variance (map units squared) the ``weighted`` loss divides by."""
-    depth_relative_sigma_cap: float | None = 1.0
-    """``weighted``: largest depth standard deviation read, as a fraction of the depth (None: uncapped;
-    see :mod:`nerfslam.mapping.nerf.losses`)."""
     depth_weights_normalized: bool = True
     """``weighted``: rescale the weights ``1 / var`` to mean 1 over the batch, so that the term has the
     scale of ``raw`` under ``depth_weight`` (see :mod:`nerfslam.mapping.nerf.losses`); false is the
@@ -295,8 +292,7 @@ class NeRFMapper:
         _, far = ray_box_intersection(origins.detach(), directions.detach(), self.field.bounds, c.near)
         target_depth = torch.where(batch.depth <= far, batch.depth, torch.zeros_like(batch.depth))
         loss_depth = depth_loss(
-            out.depth, target_depth, batch.variance, c.depth_loss, c.depth_variance_floor, c.depth_weights_normalized,
-            c.depth_relative_sigma_cap,
+            out.depth, target_depth, batch.variance, c.depth_loss, c.depth_variance_floor, c.depth_weights_normalized
         )
         loss = loss_rgb + c.depth_weight * loss_depth
         self.optimizer.zero_grad(set_to_none=True)

@@ -27,12 +27,10 @@ def test_weighted_with_variance_v_is_raw_over_v():
     for v in (0.01, 0.5, 3.0):
         variance = torch.full((100,), v)
         raw = depth_loss(rendered, target, variance, "raw")
-        weighted = depth_loss(rendered, target, variance, "weighted", variance_floor=1e-6, normalize=False,
-                              relative_sigma_cap=None)
+        weighted = depth_loss(rendered, target, variance, "weighted", variance_floor=1e-6, normalize=False)
         torch.testing.assert_close(weighted, raw / v)
         # Normalised weights have mean 1: a constant variance gives the raw loss.
-        torch.testing.assert_close(depth_loss(rendered, target, variance, "weighted", variance_floor=1e-6,
-                                              relative_sigma_cap=None), raw)
+        torch.testing.assert_close(depth_loss(rendered, target, variance, "weighted", variance_floor=1e-6), raw)
 
 
 def test_weighted_is_mahalanobis_per_pixel_with_floor():
@@ -43,17 +41,6 @@ def test_weighted_is_mahalanobis_per_pixel_with_floor():
     assert math.isclose(got.item(), (1 / 0.5 + 4 / 2.0 + 0.25 / 0.25) / 3, rel_tol=1e-6)
     normalized = depth_loss(rendered, target, variance, "weighted", variance_floor=0.25)
     assert math.isclose(normalized.item(), (1 / 0.5 + 4 / 2.0 + 0.25 / 0.25) / (2 + 0.5 + 4), rel_tol=1e-6)
-
-
-def test_weighted_caps_sigma_at_a_fraction_of_the_depth():
-    rendered = torch.tensor([1.0, 1.0, 1.0])
-    target = torch.tensor([2.0, 4.0, 3.0])
-    variance = torch.tensor([1.0, 1e6, float("inf")])  # pixel 1 barely observed; pixel 2 invalid
-    got = depth_loss(rendered, target, variance, "weighted", normalize=False, relative_sigma_cap=0.5)
-    # Pixel 0 keeps its variance 1 (cap 1); pixel 1 is read at (0.5 * 4)^2 = 4, not 1e6.
-    assert math.isclose(got.item(), (1 / 1.0 + 9 / 4.0) / 2, rel_tol=1e-6)
-    uncapped = depth_loss(rendered, target, variance, "weighted", normalize=False, relative_sigma_cap=None)
-    assert math.isclose(uncapped.item(), (1 / 1.0 + 9 / 1e6) / 2, rel_tol=1e-6)
 
 
 def test_none_and_all_invalid_give_zero_with_gradient_path():
