@@ -81,7 +81,7 @@ INLINE uint16_t f32_to_bf16(float f) {
  * SIMD_FORWARD(points, table, out, n, l, num_levels, lv) and SIMD_BACKWARD_POINTS(points, table,
  * grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points when
  * simd_serves() and return how many (0: none, the scalar loop does all). */
-#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS)                                                        \
+#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS)                \
     INLINE T clamp01_##SUFFIX(T v) { return v < (T)0 ? (T)0 : (v > (T)1 ? (T)1 : v); }                     \
                                                                                                            \
     /* Cell corner index along one axis and the fraction within the cell.  NaN maps to corner 0 and        \
@@ -250,9 +250,9 @@ INLINE uint16_t f32_to_bf16(float f) {
         }                                                                                                  \
     }
 
-/* ---- AVX-512 forward and point gradient (x86-64, GCC or clang; chosen at run time) ---------------------------------- */
+/* ---- AVX-512 forward and point gradient (x86-64, GCC or clang; chosen at run time) ------------- */
 
-/* Points ahead whose corner rows the vector forward prefetches: a multiple of its 16. */
+/* Points ahead whose corner rows the vector kernels prefetch: a multiple of their 16. */
 #define SIMD_PREFETCH_AHEAD 64
 
 static int simd_requested = 1;
@@ -422,11 +422,6 @@ SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, con
     return 16 * blocks;
 }
 
-/* Whether the vector forward serves this call: asked for, run on AVX-512, two features per level, and
- * every row and output index within its 32-bit lanes. */
-static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) {
-    return simd_requested && F == 2 && rows <= INT32_MAX && 16 * num_levels <= INT32_MAX && simd_supported();
-}
 #define SIMD_FORWARD_F32(points, table, out, n, l, num_levels, lv) \
     forward_level_avx512(points, table, out, n, l, num_levels, lv, 0)
 #define SIMD_FORWARD_F32_BF16(points, table, out, n, l, num_levels, lv) \
@@ -436,7 +431,7 @@ static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) {
 #define SIMD_BACKWARD_POINTS_F32_BF16(points, table, grad_out, grad_points, n, l, num_levels, lv) \
     backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, 1)
 #else
-static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) { (void)F; (void)rows; (void)num_levels; return 0; }
+static int simd_supported(void) { return 0; }
 #define SIMD_FORWARD_F32(...) 0
 #define SIMD_FORWARD_F32_BF16(...) 0
 #define SIMD_BACKWARD_POINTS_F32(...) 0
@@ -444,15 +439,17 @@ static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) { (void)F; (
 #endif
 #define NO_SIMD(...) 0
 
-/* Turns the vector forward off (0) or back on (1; -1 only asks); returns whether it now serves F == 2
+/* Whether the vector kernels serve this call: asked for, run on AVX-512, two features per level, and
+ * every row and output index within its 32-bit lanes. */
+static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) {
+    return simd_requested && F == 2 && rows <= INT32_MAX && 16 * num_levels <= INT32_MAX && simd_supported();
+}
+
+/* Turns the vector kernels off (0) or back on (1; -1 only asks); returns whether they now serve F == 2
  * calls.  The tests compare both paths. */
 int hashgrid_simd(int request) {
     if (request >= 0) simd_requested = request;
-#if defined(__x86_64__) && defined(__GNUC__)
     return simd_requested && simd_supported();
-#else
-    return 0;
-#endif
 }
 
 HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_POINTS_F32)
