@@ -205,6 +205,9 @@ class DenseBATracker:
             return None
         median = float(np.median(depth[valid]))
         inv_depth = np.where(valid, median / np.where(valid, depth, 1.0), 1.0)
+        # A depth the flow pins down less than the BA's prior would is no measurement (DIS in an
+        # untextured or mismatched patch): it starts at the median, where the BA leaves it.
+        inv_depth[self._flow_information(pair.conf_ab, inv_depth, R, t / median) < self.config.ba.depth_prior] = 1.0
         world_to_cam = np.eye(4)
         world_to_cam[:3, :3], world_to_cam[:3, 3] = R, t / median
         self.keyframes.append(keyframe)
@@ -257,6 +260,17 @@ class DenseBATracker:
             d_b = (a11 * b2 - a12 * b1) / det
         d_a[(d_a <= 0) | (d_b <= 0) | (det < 1e-12)] = np.nan
         return d_a.reshape(self._grid.shape[:2])
+
+    def _flow_information(self, conf_ab: np.ndarray, inv_depth: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Information ``w |d pi_b / d rho_a|^2`` the flow ``a -> b`` of confidence ``conf_ab (h, w)`` gives
+        on each inverse depth ``inv_depth (h, w)`` of ``a`` (``x_b = R x_a + t``), the BA's weighting."""
+        intr = self.ba_intrinsics
+        f_a = np.c_[self._grid.reshape(-1, 2), np.ones(conf_ab.size)] @ np.linalg.inv(intr.K).T
+        q = f_a @ R.T + inv_depth.reshape(-1, 1) * t  # rho * (point in b)
+        z = np.where(np.abs(q[:, 2]) > 1e-9, q[:, 2], 1e-9)
+        du = intr.fx * (t[0] * z - q[:, 0] * t[2]) / z**2
+        dv = intr.fy * (t[1] * z - q[:, 1] * t[2]) / z**2
+        return (conf_ab.reshape(-1) / self.config.flow_noise_px**2 * (du**2 + dv**2)).reshape(conf_ab.shape)
 
     def _propagate_depth(self, target: int, source: int) -> torch.Tensor:
         """Inverse depth ``(n,)`` of window keyframe ``target``: each pixel follows the flow
