@@ -190,3 +190,44 @@ def test_tracker_is_deterministic(short_sequence):
         runs.append(tracker.trajectory())
     assert len(runs[0][0]) >= 2
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+
+
+def test_flow_information_is_the_bundle_adjustment_depth_information():
+    """The two-view start's test of which triangulated depths the flow measures uses the same
+    information ``w |d pi / d rho|^2`` the BA's depth block holds for that edge."""
+    from nerfslam.geometry.lie import se3_inverse
+    from nerfslam.tracking.ba_problem import Edges
+
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=2, seed=4)
+    one_edge = edges.ii == 0
+    edges = Edges(edges.ii[one_edge], edges.jj[one_edge], edges.targets[one_edge], edges.weights[one_edge])
+    options = BAOptions()
+    system, _ = linearize(poses, inv_depth, rays, edges, intr, Gauge.first_fixed(poses, torch.tensor([True, False])), options)
+    config = lookup("tracker", "dense_ba").config_cls(ba_downsample=1)
+    tracker = build("tracker", config, intrinsics=intr)
+    world_to_b = se3_inverse(poses[1]).numpy()
+    conf = (edges.weights[0] * config.flow_noise_px**2).numpy().reshape(intr.height, intr.width)
+    info = tracker._flow_information(conf, inv_depth[0].numpy().reshape(intr.height, intr.width), world_to_b[:3, :3], world_to_b[:3, 3])
+    assert np.allclose(info.reshape(-1), (system.p[0] - options.depth_prior).numpy(), rtol=1e-5, atol=1e-9)
+    assert (info.reshape(-1)[edges.weights[0].numpy() == 0] == 0).all() and info.max() > 1.0
+
+
+def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
+    """An untextured band gives DIS flow but no confidence: its triangulated depths are no
+    measurement, so the first keyframe's inverse depths there start (and stay) at the median, 1."""
+    intrinsics, frames = short_sequence
+    band = intrinsics.height // 4
+    blank = []
+    for frame in frames:
+        rgb = frame.rgb.copy()
+        rgb[:band] = 0.5
+        blank.append(dataclasses.replace(frame.observation(), rgb=rgb))
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(), intrinsics=intrinsics)
+    for frame in blank:
+        if tracker.track(frame) is not None:
+            break
+    h, w = tracker.ba_intrinsics.height, tracker.ba_intrinsics.width
+    rho = tracker.inv_depth[0].view(h, w)
+    inner = rho[1 : band // tracker.config.ba_downsample - 2, 2:-2]  # clear of the texture's blur
+    assert inner.numel() > 20
+    assert torch.allclose(inner, torch.ones_like(inner), atol=1e-3)
