@@ -2,7 +2,8 @@
 
 Per frame, the flow from the last keyframe decides whether the frame becomes a keyframe (mean flow
 above ``keyframe_flow_px`` BA pixels).  The first two keyframes are initialised from the essential
-matrix of their flow, with the scale set so that the first keyframe's median depth is 1; each later
+matrix of their flow, with the scale set so that the first keyframe's median depth is 1 (a pixel
+whose flow informs its depth less than the BA's depth prior starts at that median); each later
 keyframe starts at the previous keyframe's pose, refined by motion-only BA against the window's
 depths, with its depths propagated from the previous keyframe through the flow.  Then the window
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors)
@@ -205,8 +206,8 @@ class DenseBATracker:
             return None
         median = float(np.median(depth[valid]))
         inv_depth = np.where(valid, median / np.where(valid, depth, 1.0), 1.0)
-        # A depth the flow pins down less than the BA's prior would is no measurement (DIS in an
-        # untextured or mismatched patch): it starts at the median, where the BA leaves it.
+        # A depth the flow constrains less than the BA's depth prior does was not measured (DIS in an
+        # untextured or mismatched patch): it starts at the median, and the BA leaves it there.
         inv_depth[self._flow_information(pair.conf_ab, inv_depth, R, t / median) < self.config.ba.depth_prior] = 1.0
         world_to_cam = np.eye(4)
         world_to_cam[:3, :3], world_to_cam[:3, 3] = R, t / median
