@@ -183,3 +183,31 @@ def test_tracker_depth_metrics_rank_sigma_against_error():
     shuffled = tracker_depth_metrics({0: (depth, rng.permutation(sigma.ravel()).reshape(gt.shape) ** 2)}, truth, 1.0)
     assert abs(shuffled["depth_uncertainty"]["spearman"]) < 0.1
     assert tracker_depth_metrics({0: (depth, np.zeros_like(depth))}, truth, 1.0) == {}
+
+
+def test_uncertainty_deciles_match_calibrated_noise_and_expose_overconfident_pixels():
+    import numpy as np
+
+    from nerfslam.eval.tracker_depth import uncertainty_deciles
+
+    rng = np.random.default_rng(1)
+    gt = np.full((100, 100), 2.0)
+    sigma = np.exp(rng.uniform(np.log(0.01), np.log(0.5), gt.shape))
+    depth = gt + sigma * rng.standard_normal(gt.shape)
+    truth = type("GT", (), {"depth": lambda self, i: gt})()
+    calibrated = uncertainty_deciles({0: (depth / 2, (sigma / 2) ** 2)}, truth, scale=2.0)
+    assert calibrated["pixels"] == gt.size and len(calibrated["deciles"]) == 10
+    for tenth in calibrated["deciles"]:  # honest sigmas: the error of each tenth is its sigma
+        assert tenth["rms_error_cm"] == pytest.approx(tenth["sigma_cm"], rel=0.1)
+    shares = [tenth["weight_share"] for tenth in calibrated["deciles"]]
+    assert sum(shares) == pytest.approx(1.0) and shares == sorted(shares, reverse=True)
+    assert calibrated["weighted_mean_error_cm"] < calibrated["mean_error_cm"]
+    # A few pixels 1 m off that claim 1 cm: the weighted error shows it, the plain mean hardly.
+    liars = rng.choice(gt.size, 50, replace=False)
+    depth.flat[liars], sigma.flat[liars] = 3.0, 0.01
+    fooled = uncertainty_deciles({0: (depth, sigma**2)}, truth, scale=1.0)
+    assert fooled["mean_error_cm"] < 1.2 * calibrated["mean_error_cm"]
+    assert fooled["weighted_mean_error_cm"] > 3 * calibrated["weighted_mean_error_cm"]
+    # The loss's variance floor caps what a pixel can weigh.
+    floored = uncertainty_deciles({0: (depth, sigma**2)}, truth, scale=1.0, variance_floor=0.05**2)
+    assert floored["deciles"][0]["weight_share"] < fooled["deciles"][0]["weight_share"]
