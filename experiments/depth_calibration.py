@@ -1,7 +1,8 @@
 """Does the tracker's depth variance describe its depth error?  Tracks a sequence (no mapping) and
-prints one JSON object: the tracker's ATE, its depth metrics as a run reports them, and the error
-against the predicted sigma per tenth of the pixels, with each tenth's share of the weighted depth
-loss's weights (:func:`nerfslam.eval.tracker_depth.uncertainty_deciles`).
+prints one JSON object: the tracker's ATE, whether every pose, depth and variance it sent is finite,
+its depth metrics as a run reports them, and the error against the predicted sigma per tenth of the
+pixels, with each tenth's share of the weighted depth loss's weights
+(:func:`nerfslam.eval.tracker_depth.uncertainty_deciles`).
 
     python experiments/depth_calibration.py                               # conf/slam.yaml: diorama
     python experiments/depth_calibration.py conf/slam.yaml dataset.scene=gallery
@@ -19,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from nerfslam.config.registry import build
@@ -55,6 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "config": args.config, "overrides": args.overrides, "scene": sequence.name, "frames": len(sequence),
         "keyframes": len(ids), "frames_per_s": len(sequence) / seconds, "ate_rmse_cm": alignment["ate_rmse_cm"],
+        "all_finite": bool(torch.isfinite(poses).all()) and all(np.isfinite(d).all() and np.isfinite(v).all()
+                                                               for d, v in collector.depths.values()),
         **tracker_depth_metrics(collector.depths, sequence.ground_truth, sim3.scale),
         "calibration": uncertainty_deciles(collector.depths, sequence.ground_truth, sim3.scale,
                                            getattr(cfg.mapper, "depth_variance_floor", 0.0)),
