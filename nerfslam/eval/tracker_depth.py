@@ -52,9 +52,46 @@ def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_
     return np.concatenate(errors), np.concatenate(sigmas)
 
 
+def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weights: np.ndarray | None = None
+                     ) -> dict[str, np.ndarray]:
+    """Errors grouped by predicted sigma into ``bins`` bins of equal count (quantiles of sigma).
+
+    Args:
+        sigma: ``(N,)`` predicted standard deviations (> 0).
+        error: ``(N,)`` signed errors, same units.
+        weights: ``(N,)`` optional per-pixel weights (e.g. a loss's ``1 / variance``).
+
+    Returns:
+        ``(B,)`` arrays (``B <= bins``; equal quantiles merge): ``count``, ``sigma_rms`` (the RMS the
+        predictions claim), ``error_rms``, ``error_median_abs`` and ``within_one_sigma`` (fraction with
+        ``|error| <= sigma``: 0.6827 when calibrated and Gaussian); with ``weights``, also
+        ``weight_share``, each bin's part of their sum.
+    """
+    sigma, error = np.asarray(sigma, np.float64), np.asarray(error, np.float64)
+    if sigma.shape != error.shape or sigma.ndim != 1 or sigma.size == 0:
+        raise ValueError(f"calibration_bins: sigma {sigma.shape} and error {error.shape} must be equal, non-empty 1-D")
+    edges = np.unique(np.quantile(sigma, np.linspace(0, 1, bins + 1)))
+    which = np.clip(np.searchsorted(edges, sigma, side="right") - 1, 0, max(len(edges) - 2, 0))
+    keys = ("count", "sigma_rms", "error_rms", "error_median_abs", "within_one_sigma") + (("weight_share",) if weights is not None else ())
+    rows: dict[str, list[float]] = {k: [] for k in keys}
+    for b in range(max(len(edges) - 1, 1)):
+        s, e = sigma[which == b], error[which == b]
+        if s.size == 0:
+            continue
+        rows["count"].append(s.size)
+        rows["sigma_rms"].append(float(np.sqrt(np.mean(s**2))))
+        rows["error_rms"].append(float(np.sqrt(np.mean(e**2))))
+        rows["error_median_abs"].append(float(np.median(np.abs(e))))
+        rows["within_one_sigma"].append(float(np.mean(np.abs(e) <= s)))
+        if weights is not None:
+            rows["weight_share"].append(float(weights[which == b].sum() / weights.sum()))
+    return {k: np.asarray(v) for k, v in rows.items()}
+
+
 def uncertainty_deciles(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float,
                         variance_floor: float = 0.0) -> dict:
-    """Calibration of the predicted depth sigma, per tenth of the pixels sorted by it.
+    """Calibration of the predicted depth sigma per tenth of the pixels sorted by it, and what the
+    weighted depth loss makes of it.
 
     Args:
         depths, ground_truth, scale: as :func:`tracker_depth_metrics`.
@@ -62,29 +99,20 @@ def uncertainty_deciles(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground
             (``mapper.depth_variance_floor``).
 
     Returns:
-        ``{"pixels", "mean_error_cm", "weighted_mean_error_cm", "deciles": [{"sigma_cm", "rms_error_cm",
-        "mean_error_cm", "weight_share"}, ...]}``: ``sigma_cm`` is the root mean variance of the tenth,
-        ``weight_share`` its part of the total weight ``1 / max(variance, variance_floor)``, and
-        ``weighted_mean_error_cm`` the error averaged with those weights; ``{}`` without pixels.
+        ``{"pixels", "mean_error_cm", "weighted_mean_error_cm", "deciles"}``: the mean absolute error
+        plain and under the loss's weights ``1 / max(variance, variance_floor)``, and
+        :func:`calibration_bins` of the errors with those weights (metres; lists); ``{}`` with fewer
+        than 10 pixels.
     """
     error, sigma = _errors_and_sigmas(depths, ground_truth, scale)
     if len(error) < 10:
         return {}
     weight = 1.0 / np.maximum((sigma / scale) ** 2, variance_floor)
-    order = np.argsort(sigma, kind="stable")
-    deciles = []
-    for part in np.array_split(order, 10):
-        deciles.append({
-            "sigma_cm": float(np.sqrt(np.mean(sigma[part] ** 2)) * 100),
-            "rms_error_cm": float(np.sqrt(np.mean(error[part] ** 2)) * 100),
-            "mean_error_cm": float(error[part].mean() * 100),
-            "weight_share": float(weight[part].sum() / weight.sum()),
-        })
     return {
         "pixels": int(len(error)),
         "mean_error_cm": float(error.mean() * 100),
         "weighted_mean_error_cm": float((weight * error).sum() / weight.sum() * 100),
-        "deciles": deciles,
+        "deciles": {k: v.tolist() for k, v in calibration_bins(sigma, error, 10, weight).items()},
     }
 
 

@@ -29,11 +29,12 @@ from matplotlib.figure import Figure
 from nerfslam.atomic import atomic_write
 from nerfslam.data.images import resize_depth, resize_rgb
 from nerfslam.eval.metrics import depth_l1_cm, psnr
+from nerfslam.eval.tracker_depth import calibration_bins
 from nerfslam.viz.point_cloud import point_cloud_image
 from nerfslam.viz.run_files import (
     Snapshot, map_unit, open_sequence, read_keyframe_render, read_keyframes, read_snapshot, run_label,
 )
-from nerfslam.viz.uncertainty import GAUSSIAN_ONE_SIGMA, calibration_bins, depth_errors, depth_sigma, window_points
+from nerfslam.viz.uncertainty import GAUSSIAN_ONE_SIGMA, depth_errors, depth_sigma, window_points
 
 PAPER_MAX_SIGMA = 1.0
 """The paper's visualisation threshold on the depth standard deviation (sigma_d <= 1.0)."""
@@ -255,7 +256,7 @@ def depth_weighting_figure(raw_run: RunRef, weighted_run: RunRef, out_stem: Path
 
 
 def calibration_figure(bins_by_label: dict[str, dict[str, np.ndarray]], title: str | None = None) -> Figure:
-    """Two panels from :func:`~nerfslam.viz.uncertainty.calibration_bins` results, one line per label:
+    """Two panels from :func:`~nerfslam.eval.tracker_depth.calibration_bins` results, one line per label:
     RMS depth error against the RMS predicted sigma (log-log, diagonal = calibrated), and the fraction
     of errors within one sigma (68.3% for a calibrated Gaussian)."""
     if not bins_by_label:

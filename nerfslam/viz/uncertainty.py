@@ -86,33 +86,3 @@ def depth_errors(run_dir: Path) -> DepthErrors:
     if not all_sigma or not sum(len(s) for s in all_sigma):
         raise ValueError(f"{run_dir}: no keyframe pixel has both a tracker depth and a ground-truth depth")
     return DepthErrors(np.concatenate(all_sigma), np.concatenate(all_error), scale)
-
-
-def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10) -> dict[str, np.ndarray]:
-    """Errors grouped by predicted sigma into ``bins`` bins of equal count (quantiles of sigma).
-
-    Args:
-        sigma: ``(N,)`` predicted standard deviations (> 0).
-        error: ``(N,)`` signed errors, same units.
-
-    Returns:
-        ``(B,)`` arrays (``B <= bins``; equal quantiles merge): ``count``, ``sigma_rms`` (the RMS the
-        predictions claim), ``error_rms``, ``error_median_abs`` and ``within_one_sigma`` (fraction with
-        ``|error| <= sigma``; :data:`GAUSSIAN_ONE_SIGMA` when calibrated and Gaussian).
-    """
-    sigma, error = np.asarray(sigma, np.float64), np.asarray(error, np.float64)
-    if sigma.shape != error.shape or sigma.ndim != 1 or sigma.size == 0:
-        raise ValueError(f"calibration_bins: sigma {sigma.shape} and error {error.shape} must be equal, non-empty 1-D")
-    edges = np.unique(np.quantile(sigma, np.linspace(0, 1, bins + 1)))
-    which = np.clip(np.searchsorted(edges, sigma, side="right") - 1, 0, max(len(edges) - 2, 0))
-    rows: dict[str, list[float]] = {k: [] for k in ("count", "sigma_rms", "error_rms", "error_median_abs", "within_one_sigma")}
-    for b in range(max(len(edges) - 1, 1)):
-        s, e = sigma[which == b], error[which == b]
-        if s.size == 0:
-            continue
-        rows["count"].append(s.size)
-        rows["sigma_rms"].append(float(np.sqrt(np.mean(s**2))))
-        rows["error_rms"].append(float(np.sqrt(np.mean(e**2))))
-        rows["error_median_abs"].append(float(np.median(np.abs(e))))
-        rows["within_one_sigma"].append(float(np.mean(np.abs(e) <= s)))
-    return {k: np.asarray(v) for k, v in rows.items()}

@@ -196,10 +196,11 @@ def test_uncertainty_deciles_match_calibrated_noise_and_expose_overconfident_pix
     depth = gt + sigma * rng.standard_normal(gt.shape)
     truth = type("GT", (), {"depth": lambda self, i: gt})()
     calibrated = uncertainty_deciles({0: (depth / 2, (sigma / 2) ** 2)}, truth, scale=2.0)
-    assert calibrated["pixels"] == gt.size and len(calibrated["deciles"]) == 10
-    for tenth in calibrated["deciles"]:  # honest sigmas: the error of each tenth is its sigma
-        assert tenth["rms_error_cm"] == pytest.approx(tenth["sigma_cm"], rel=0.1)
-    shares = [tenth["weight_share"] for tenth in calibrated["deciles"]]
+    deciles = calibrated["deciles"]
+    assert calibrated["pixels"] == gt.size and len(deciles["count"]) == 10
+    # honest sigmas: the error of each tenth is its sigma (in metres, after the scale)
+    assert np.allclose(deciles["error_rms"], deciles["sigma_rms"], rtol=0.1)
+    shares = deciles["weight_share"]
     assert sum(shares) == pytest.approx(1.0) and shares == sorted(shares, reverse=True)
     assert calibrated["weighted_mean_error_cm"] < calibrated["mean_error_cm"]
     # A few pixels 1 m off that claim 1 cm: the weighted error shows it, the plain mean hardly.
@@ -210,4 +211,4 @@ def test_uncertainty_deciles_match_calibrated_noise_and_expose_overconfident_pix
     assert fooled["weighted_mean_error_cm"] > 3 * calibrated["weighted_mean_error_cm"]
     # The loss's variance floor caps what a pixel can weigh.
     floored = uncertainty_deciles({0: (depth, sigma**2)}, truth, scale=1.0, variance_floor=0.05**2)
-    assert floored["deciles"][0]["weight_share"] < fooled["deciles"][0]["weight_share"]
+    assert floored["deciles"]["weight_share"][0] < fooled["deciles"]["weight_share"][0]

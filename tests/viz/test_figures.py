@@ -10,13 +10,14 @@ import pytest
 from PIL import Image
 
 from figure_sweep import SNAPSHOT_TIME_S, tiny_sweep
+from nerfslam.eval.tracker_depth import calibration_bins
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.viz.figures import (
     depth_calibration_figure, depth_weighting_figure, overview_figure, read_calibration_table, render_grid_figure,
 )
 from nerfslam.viz.point_cloud import point_cloud_image
 from nerfslam.viz.run_files import KeyframeWindow, read_keyframes, read_snapshot
-from nerfslam.viz.uncertainty import GAUSSIAN_ONE_SIGMA, calibration_bins, depth_errors, depth_sigma, window_points
+from nerfslam.viz.uncertainty import GAUSSIAN_ONE_SIGMA, depth_errors, depth_sigma, window_points
 
 
 @pytest.fixture(scope="module")
