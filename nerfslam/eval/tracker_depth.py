@@ -10,7 +10,7 @@ ground truth after the one global Sim(3) scale (monocular trackers work in their
 
 :func:`uncertainty_deciles` goes further for ``experiments/depth_calibration.py``: error against
 predicted sigma per tenth of the pixels, and the mean error under the weights ``1 / variance`` the
-weighted depth loss gives them (worse than the plain mean error means the weighting hurts).
+weighted depth loss gives them (above the plain mean error, the weights favour the worse pixels).
 """
 
 from __future__ import annotations
@@ -70,9 +70,14 @@ def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weigh
     sigma, error = np.asarray(sigma, np.float64), np.asarray(error, np.float64)
     if sigma.shape != error.shape or sigma.ndim != 1 or sigma.size == 0:
         raise ValueError(f"calibration_bins: sigma {sigma.shape} and error {error.shape} must be equal, non-empty 1-D")
+    keys = ["count", "sigma_rms", "error_rms", "error_median_abs", "within_one_sigma"]
+    if weights is not None:
+        weights = np.asarray(weights, np.float64)
+        if weights.shape != sigma.shape:
+            raise ValueError(f"calibration_bins: weights {weights.shape} must match sigma {sigma.shape}")
+        keys.append("weight_share")
     edges = np.unique(np.quantile(sigma, np.linspace(0, 1, bins + 1)))
     which = np.clip(np.searchsorted(edges, sigma, side="right") - 1, 0, max(len(edges) - 2, 0))
-    keys = ("count", "sigma_rms", "error_rms", "error_median_abs", "within_one_sigma") + (("weight_share",) if weights is not None else ())
     rows: dict[str, list[float]] = {k: [] for k in keys}
     for b in range(max(len(edges) - 1, 1)):
         s, e = sigma[which == b], error[which == b]
