@@ -117,6 +117,9 @@ class DenseBATracker:
         self.rays = self.ba_intrinsics.rays(device=self.device, dtype=torch.float32).reshape(-1, 3)
         grid_v, grid_u = np.mgrid[0:h, 0:w].astype(np.float32)
         self._grid = np.stack([grid_u, grid_v], axis=-1)  # (h, w, 2)
+        # (h w, 3) float64 ray K^-1 (u, v, 1) of each BA pixel, for the two-view start.
+        pixels = np.c_[self._grid.reshape(-1, 2).astype(np.float64), np.ones(h * w)]
+        self._grid_rays = pixels @ np.linalg.inv(self.ba_intrinsics.K).T
         self.keyframes: list[_Keyframe] = []
         self.poses = torch.zeros(0, 4, 4, dtype=torch.float64, device=self.device)
         self.inv_depth = torch.zeros(0, h * w, dtype=torch.float32, device=self.device)
@@ -250,7 +253,7 @@ class DenseBATracker:
         NaN where it is behind either camera."""
         K_inv = np.linalg.inv(self.ba_intrinsics.K)
         pts_a = self._grid.reshape(-1, 2).astype(np.float64)
-        f_a = np.c_[pts_a, np.ones(len(pts_a))] @ K_inv.T @ R.T
+        f_a = self._grid_rays @ R.T
         f_b = np.c_[pts_a + flow_ab.reshape(-1, 2), np.ones(len(pts_a))] @ K_inv.T
         # [-R f_a, f_b] (d_a, d_b)^T = t, solved by 2x2 normal equations.
         a11, a12, a22 = (f_a * f_a).sum(1), -(f_a * f_b).sum(1), (f_b * f_b).sum(1)
@@ -266,8 +269,7 @@ class DenseBATracker:
         """Information ``w |d pi_b / d rho_a|^2`` the flow ``a -> b`` of confidence ``conf_ab (h, w)`` gives
         on each inverse depth ``inv_depth (h, w)`` of ``a`` (``x_b = R x_a + t``), the BA's weighting."""
         intr = self.ba_intrinsics
-        f_a = np.c_[self._grid.reshape(-1, 2), np.ones(conf_ab.size)] @ np.linalg.inv(intr.K).T
-        q = f_a @ R.T + inv_depth.reshape(-1, 1) * t  # rho * (point in b)
+        q = self._grid_rays @ R.T + inv_depth.reshape(-1, 1) * t  # rho * (point in b)
         z = np.where(np.abs(q[:, 2]) > 1e-9, q[:, 2], 1e-9)
         du = intr.fx * (t[0] * z - q[:, 0] * t[2]) / z**2
         dv = intr.fy * (t[1] * z - q[:, 1] * t[2]) / z**2
