@@ -1,7 +1,10 @@
 """``nerfslam-exp``: run an experiment sweep (the default), rebuild a report, or work with data.
 
     nerfslam-exp conf/ablation_depth.yaml [dotted.overrides ...] [--out DIR] [--jobs N]
-                 [--variant NAME ...] [--dry-run] [--force] [--launcher local|submitit]
+                 [--variant NAME ...] [--dry-run] [--force] [--in-process] [--launcher local|submitit]
+
+Options and overrides may come in any order.  Errors (bad config, bad data, an unusable --out) are
+one line on stderr and exit code 2; Ctrl-C ends a sweep with exit code 130, and a rerun resumes it.
     nerfslam-exp report results/ablation_depth
     nerfslam-exp data synth --scene diorama --out DIR
     nerfslam-exp data preview DIR --format replica
@@ -14,11 +17,24 @@ import sys
 from pathlib import Path
 
 from nerfslam.config.errors import ConfigError
+from nerfslam.engine.out_folder import OutputFolderError
 
 SUBCOMMANDS = ("run", "report", "data")
+DEFAULT_OUT = Path("runs")
+"""Parent of the default experiment folder: ``runs/<experiment name>``, never the committed results/."""
 
 
-def _add_run(subparsers) -> None:
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _add_run(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "run", help="run an experiment sweep (the default subcommand)",
         description="Expand the experiment's sweep into runs, skip the finished ones, run the rest and write "
@@ -27,8 +43,11 @@ def _add_run(subparsers) -> None:
     p.add_argument("config", help="experiment YAML, e.g. conf/ablation_depth.yaml")
     p.add_argument("overrides", nargs="*", help="dotted overrides applied to every run, e.g. mapper.depth_loss=raw "
                    "trainer.max_time_s=30; GROUP=NAME loads conf/GROUP/NAME.yaml (e.g. dataset=replica)")
-    p.add_argument("--out", type=Path, help="experiment folder (default results/<experiment name>)")
-    p.add_argument("--jobs", type=int, default=1, help="runs in parallel, each in its own process (0: in this process)")
+    p.add_argument("--out", type=Path, help=f"experiment folder (default {DEFAULT_OUT}/<experiment name>; the "
+                   "committed reference results are results/<experiment name>)")
+    p.add_argument("--jobs", type=_positive_int, default=1, help="runs in parallel, each in its own process (>= 1)")
+    p.add_argument("--in-process", action="store_true",
+                   help="run every run in this process, one after the other (for debuggers)")
     p.add_argument("--variant", action="append", default=[], metavar="NAME",
                    help="run only variants whose label or run id matches (repeatable, globs allowed)")
     p.add_argument("--dry-run", action="store_true", help="list each run's id, label and differences; run nothing")
@@ -38,24 +57,31 @@ def _add_run(subparsers) -> None:
     p.add_argument("--cluster", choices=("auto", "local", "slurm"), default="auto",
                    help="submitit executor (local: submitit's local executor, for tests)")
     p.set_defaults(func=_cmd_run)
+    return p
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from nerfslam.config.sweep import load_experiment
-    from nerfslam.engine.experiment import run_experiment, select
+    from nerfslam.engine.experiment import is_finished, run_experiment, select
 
     experiment = load_experiment(args.config, args.overrides)
     runs = select(experiment.runs, args.variant)
-    out = args.out or Path("results") / experiment.name
+    out = args.out or DEFAULT_OUT / experiment.name
     if args.dry_run:
         print(f"experiment {experiment.name}: {len(runs)} run(s) into {out}")
         for spec in runs:
-            print(f"- {spec.run_id}  [{spec.label}]  hash {spec.config_hash}")
+            status = "done" if is_finished(spec, out / "runs" / spec.run_id) else "to run"
+            print(f"- {spec.run_id}  [{spec.label}]  hash {spec.config_hash}  {status}")
             for key, (_, value) in sorted(spec.differences(experiment.base).items()):
                 print(f"    {key} = {value!r}")
         return 0
     cluster = None if args.cluster == "auto" else args.cluster
-    outcomes = run_experiment(experiment, out, args.variant, args.jobs, args.force, args.launcher, cluster)
+    jobs = 0 if args.in_process else args.jobs
+    try:
+        outcomes = run_experiment(experiment, out, args.variant, jobs, args.force, args.launcher, cluster)
+    except KeyboardInterrupt:
+        print(f"interrupted; rerun to resume (finished runs in {out} are kept)", file=sys.stderr)
+        return 130
     failed = [o.run_id for o in outcomes if not o.ok]
     if failed:
         print(f"{len(failed)} of {len(outcomes)} runs failed: {', '.join(failed)}", file=sys.stderr)
@@ -93,27 +119,32 @@ def _add_data(subparsers) -> None:
     add_data_commands(p.add_subparsers(dest="data_command", required=True, metavar="{synth,preview}"))
 
 
-def parser() -> argparse.ArgumentParser:
+def parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
+    """The top-level parser and its ``run`` subparser (which parses intermixed options itself)."""
     p = argparse.ArgumentParser(
         prog="nerfslam-exp",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Run NeRF-SLAM experiments from YAML: tracker -> covariances -> mapper, sweeps, tables and plots. "
                     "`nerfslam-exp CONFIG ...` is short for `nerfslam-exp run CONFIG ...`.",
     )
     subparsers = p.add_subparsers(dest="command", required=True, metavar="{run,report,data}")
-    _add_run(subparsers)
+    run_parser = _add_run(subparsers)
     _add_report(subparsers)
     _add_data(subparsers)
-    return p
+    p.epilog = f"The run subcommand (the default; `nerfslam-exp run --help`):\n\n{run_parser.format_help()}"
+    return p, run_parser
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] not in SUBCOMMANDS and argv[0] not in ("-h", "--help"):
         argv.insert(0, "run")
-    args = parser().parse_args(argv)
+    top, run_parser = parser()
+    # Overrides may follow options (`CONFIG --out DIR a.b=1`): intermixed parsing for `run`.
+    args = run_parser.parse_intermixed_args(argv[1:]) if argv[:1] == ["run"] else top.parse_args(argv)
     try:
         return args.func(args)
-    except (ConfigError, ValueError, FileNotFoundError) as err:
+    except (ConfigError, ValueError, FileNotFoundError, OutputFolderError) as err:
         print(f"nerfslam-exp: error: {err}", file=sys.stderr)
         return 2
 

@@ -8,5 +8,6 @@ stop: -1
 stride: 1
 width: 0                # 0 = native (1200x680 for Replica); intrinsics scale with the resize
 height: 0
+camera: cam_params      # no cam_params.json: give fx, fy, cx, cy (+ image_width, image_height, depth_scale) or use replica_default
 root: ""                # or: a folder of scene folders (NICE-SLAM's Datasets/Replica) ...
 scene: ""               # ... and the scene under it (room0, office0, ...); then path is not used

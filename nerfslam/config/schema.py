@@ -28,7 +28,7 @@ class TrainerConfig:
     eval_every_s: float = 0.0
     """Evaluate every this many seconds of mapping time (0 = off)."""
     progress: bool = True
-    """Show a progress bar when attached to a terminal."""
+    """Show a live progress line when stderr is a terminal (never under CI)."""
 
 
 @dataclasses.dataclass

@@ -51,6 +51,35 @@ class DatasetConfig(ComponentConfig):
 
 
 @dataclasses.dataclass
+class PinholeDatasetConfig(DatasetConfig):
+    """A format whose intrinsics the user may give explicitly, in place of what the format supplies."""
+
+    fx: float = 0.0
+    """Explicit intrinsics (pixels, of the files) replacing the format's own; give all of fx, fy, cx,
+    cy (0 = not given)."""
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    image_width: int = 640
+    """Width of the files (with explicit intrinsics)."""
+    image_height: int = 480
+    """Height of the files (with explicit intrinsics)."""
+
+    def explicit_intrinsics(self) -> Intrinsics | None:
+        """The intrinsics given in the config, or None when none are.
+
+        Raises:
+            ConfigError: only some of fx, fy, cx, cy are given.
+        """
+        explicit = (self.fx, self.fy, self.cx, self.cy)
+        if not any(explicit):
+            return None
+        if not all(explicit):
+            raise ConfigError("dataset.fx, fy, cx, cy: give all four explicit intrinsics, or none")
+        return Intrinsics(*explicit, self.image_width, self.image_height)
+
+
+@dataclasses.dataclass
 class FrameFiles:
     """A format's index of its source sequence, before selection: ``M`` frames.
 

@@ -1,4 +1,4 @@
-"""Lightning-style hooks the run loop calls; loggers and the progress bar are callbacks."""
+"""Lightning-style hooks the run loop calls; loggers and the progress line are callbacks."""
 
 from __future__ import annotations
 

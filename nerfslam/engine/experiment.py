@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import fnmatch
-import json
 import logging
 from pathlib import Path
 
 from nerfslam.config.sweep import Experiment, RunSpec
+from nerfslam.engine import run_folder
 from nerfslam.engine.launchers import Outcome, launch_local, launch_submitit
+from nerfslam.engine.out_folder import hold_experiment_folder
 
 log = logging.getLogger(__name__)
 
@@ -25,23 +26,27 @@ def select(runs: list[RunSpec], patterns: list[str]) -> list[RunSpec]:
 
 
 def is_finished(spec: RunSpec, run_dir: Path) -> bool:
-    """True when ``run_dir`` holds a ``results.json`` written for this exact config."""
-    try:
-        return json.loads((run_dir / "results.json").read_text()).get("config_hash") == spec.config_hash
-    except (OSError, ValueError):
-        return False
+    """True when ``run_dir`` holds a finished run of this exact config."""
+    return run_folder.finished_hash(run_dir) == spec.config_hash
 
 
 def run_experiment(experiment: Experiment, out: Path, patterns: list[str] = (), jobs: int = 1, force: bool = False,
                    launcher: str = "local", cluster: str | None = None, echo=print) -> list[Outcome]:
     """Run the selected runs of ``experiment`` under ``out/runs/`` and rebuild ``out``'s report.
 
-    Returns one outcome per selected run (finished ones skipped count as ok).
+    Holds ``out``'s lock throughout (:func:`~nerfslam.engine.out_folder.hold_experiment_folder`), so a
+    second sweep on the same folder stops at once.  Returns one outcome per selected run (finished
+    ones skipped count as ok).
     """
+    runs = select(experiment.runs, list(patterns))
+    with hold_experiment_folder(out):
+        return _run_locked(experiment, runs, out, jobs, force, launcher, cluster, echo)
+
+
+def _run_locked(experiment: Experiment, runs: list[RunSpec], out: Path, jobs: int, force: bool, launcher: str,
+                cluster: str | None, echo) -> list[Outcome]:
     from nerfslam.report import write_report
 
-    runs = select(experiment.runs, list(patterns))
-    out.mkdir(parents=True, exist_ok=True)
     todo, outcomes = [], []
     for spec in runs:
         run_dir = out / "runs" / spec.run_id

@@ -16,10 +16,14 @@ import sys
 import time
 from pathlib import Path
 
+from nerfslam.atomic import atomic_write
 from nerfslam.config.sweep import RunSpec
+from nerfslam.engine import run_folder
 from nerfslam.engine.run import run
 
 LAUNCHERS = ("local", "submitit")
+INTERRUPTED = 130
+"""Exit code of a run process stopped by Ctrl-C: its attempt is left for the next sweep to redo."""
 
 
 @dataclasses.dataclass
@@ -41,25 +45,40 @@ def _child(spec: RunSpec, run_dir: Path, index: int, count: int) -> None:
     _die_with_parent()
     try:
         run(spec, run_dir, index, count)
+    except KeyboardInterrupt:
+        sys.exit(INTERRUPTED)
     except BaseException:
         sys.exit(1)
 
 
 def _outcome(spec: RunSpec, run_dir: Path, exitcode: int | None) -> Outcome:
-    if (run_dir / "results.json").is_file() and exitcode == 0:
+    """What became of the attempt at ``spec``: finished, failed with an error.txt, or died unhandled
+    (killed, segfault), in which case its staging folder is kept as a failure that says so."""
+    if exitcode == 0 and run_folder.finished_hash(run_dir) == spec.config_hash:
         return Outcome(spec.run_id, True)
-    error = run_dir / "error.txt"
+    if exitcode in (INTERRUPTED, -signal.SIGINT, -signal.SIGTERM):
+        return Outcome(spec.run_id, False, "interrupted")
+    stage = run_folder.staging_dir(run_dir)
+    if stage.is_dir():
+        message = f"run process died with exit code {exitcode}"
+        atomic_write(stage / "error.txt", message + "\n")
+        error = run_folder.keep_failure(run_dir, stage) / "error.txt"
+        return Outcome(spec.run_id, False, f"{message} (see {error})")
+    error = run_folder.error_file(run_dir)
     if error.is_file():
         last = error.read_text().strip().splitlines()[-1:] or [""]
         return Outcome(spec.run_id, False, f"{last[0]} (see {error})")
-    message = f"run process died with exit code {exitcode}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    error.write_text(message + "\n")
-    return Outcome(spec.run_id, False, message)
+    return Outcome(spec.run_id, False, f"run process died with exit code {exitcode} before it started")
 
 
 def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcome]:
-    """Run each ``(spec, run_dir)``; ``jobs`` processes at a time (0: in this process)."""
+    """Run each ``(spec, run_dir)``; ``jobs`` processes at a time (0: in this process).
+
+    Ctrl-C (KeyboardInterrupt) stops the run processes and propagates; their unfinished attempts
+    are redone by the next sweep.
+    """
+    if jobs < 0:
+        raise ValueError(f"jobs must be >= 0 (0: in this process), got {jobs}")
     count = len(runs)
     if jobs == 0:
         outcomes = []
@@ -74,19 +93,26 @@ def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcom
     pending = list(enumerate(runs))
     active: list[tuple[multiprocessing.Process, RunSpec, Path]] = []
     done: dict[str, Outcome] = {}
-    while pending or active:
-        while pending and len(active) < jobs:
-            index, (spec, run_dir) = pending.pop(0)
-            process = context.Process(target=_child, args=(spec, run_dir, index, count), name=spec.run_id)
-            process.start()
-            active.append((process, spec, run_dir))
-        for item in list(active):
-            process, spec, run_dir = item
-            if not process.is_alive():
-                process.join()
-                done[spec.run_id] = _outcome(spec, run_dir, process.exitcode)
-                active.remove(item)
-        time.sleep(0.05)
+    try:
+        while pending or active:
+            while pending and len(active) < jobs:
+                index, (spec, run_dir) = pending.pop(0)
+                process = context.Process(target=_child, args=(spec, run_dir, index, count), name=spec.run_id)
+                process.start()
+                active.append((process, spec, run_dir))
+            for item in list(active):
+                process, spec, run_dir = item
+                if not process.is_alive():
+                    process.join()
+                    done[spec.run_id] = _outcome(spec, run_dir, process.exitcode)
+                    active.remove(item)
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        for process, _, _ in active:
+            process.terminate()
+        for process, _, _ in active:
+            process.join()
+        raise
     return [done[spec.run_id] for spec, _ in runs]
 
 

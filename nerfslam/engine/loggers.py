@@ -1,4 +1,4 @@
-"""Callbacks that record a run: metrics.csv, TensorBoard, and a terminal progress bar."""
+"""Callbacks that record a run: metrics.csv, TensorBoard, and a live progress line on a terminal."""
 
 from __future__ import annotations
 
@@ -6,9 +6,12 @@ import csv
 import importlib.util
 import logging
 import math
+import os
 import sys
-from typing import Any
+import time
+from typing import Any, TextIO
 
+from nerfslam.config.schema import TrainerConfig
 from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.tracking.packet import KeyframePacket
 
@@ -94,46 +97,85 @@ class TensorBoardLogger(Callback):
         self._writer.close()
 
 
-class ProgressBar(Callback):
-    """``run i/N``, tracked frames, mapper step and the latest PSNR / L1, on a terminal only."""
+class ProgressLine(Callback):
+    """One live line per run on a terminal: frames tracked, mapper steps, the last PSNR and Depth L1,
+    and an estimate of the time left.
 
-    def __init__(self, total_steps: int):
-        self.total_steps = total_steps
-        self._bar = None
+    Quiet where nobody watches: when ``stream`` is not a terminal, or under CI (the ``CI`` environment
+    variable).  The estimate is tracking left at the tracking rate so far, plus mapping left under the
+    budgets (``max_time_s``, ``max_steps`` at the step rate so far); evaluation time is not in it.
+    """
+
+    def __init__(self, config: TrainerConfig, label: str, run_index: int = 0, run_count: int = 1,
+                 stream: TextIO | None = None, interval_s: float = 0.25):
+        self.config = config
+        self.prefix = f"run {run_index + 1}/{run_count} {label}"
+        self.stream = stream or sys.stderr
+        self.interval_s = interval_s
+        self._last_draw = -math.inf
 
     @staticmethod
-    def wanted() -> bool:
-        return sys.stderr.isatty()
+    def wanted(stream: TextIO | None = None) -> bool:
+        return (stream or sys.stderr).isatty() and not os.environ.get("CI")
 
-    def on_run_start(self, state: RunState) -> None:
-        from tqdm import tqdm
+    def status(self, text: str) -> None:
+        """Show ``text`` after the run's name (e.g. what is being prepared)."""
+        self._write(f"{self.prefix}: {text}")
 
-        self._bar = tqdm(total=self.total_steps, desc=f"run {state.run_index + 1}/{state.run_count} {state.label}",
-                         unit="step", dynamic_ncols=True, leave=True)
+    def eta_s(self, state: RunState) -> float | None:
+        """Seconds left, or None before there is a rate to extrapolate."""
+        cfg = self.config
+        if not state.tracking_done and state.frames_tracked == 0:
+            return None
+        tracking = 0.0
+        if not state.tracking_done:
+            tracking = (state.frame_count - state.frames_tracked) * state.tracking_s / state.frames_tracked
+        mapping = [max(0.0, cfg.max_time_s - state.mapping_s)] if cfg.max_time_s > 0 else []
+        if state.step > 0:
+            mapping.append(max(0, cfg.max_steps - state.step) * state.mapping_s / state.step)
+        if not mapping:
+            return None
+        return tracking + min(mapping)
 
-    def _postfix(self, state: RunState) -> dict[str, str]:
-        post = {"frames": f"{state.frames_tracked}/{state.frame_count}", "kf": str(state.keyframes)}
+    def line(self, state: RunState) -> str:
+        parts = [f"frames {state.frames_tracked}/{state.frame_count}", f"steps {state.step}"]
         train = state.last_metrics.get("train_views") or {}
         if train.get("psnr") is not None:
-            post["PSNR"] = f"{train['psnr']:.2f}"
+            parts.append(f"PSNR {train['psnr']:.2f} dB")
         if train.get("depth_l1_cm") is not None:
-            post["L1"] = f"{train['depth_l1_cm']:.1f}cm"
-        return post
+            parts.append(f"L1 {train['depth_l1_cm']:.1f} cm")
+        eta = self.eta_s(state)
+        parts.append("ETA " + ("?" if eta is None else f"{int(eta) // 60}m{int(eta) % 60:02d}s"))
+        return f"{self.prefix}: " + "  ".join(parts)
+
+    def _draw(self, state: RunState, force: bool = False) -> None:
+        now = time.perf_counter()
+        if force or now - self._last_draw >= self.interval_s:
+            self._last_draw = now
+            self._write(self.line(state))
+
+    def _write(self, text: str) -> None:
+        self.stream.write(f"\r{text}\x1b[K")  # back to the line start, clear what the last line left
+        self.stream.flush()
+
+    def on_run_start(self, state: RunState) -> None:
+        self._draw(state, force=True)
+
+    def on_keyframe(self, state: RunState, packet: KeyframePacket) -> None:
+        self._draw(state)
 
     def on_step_end(self, state: RunState, stats: dict[str, float]) -> None:
-        self._bar.n = min(state.step, self.total_steps)
-        self._bar.set_postfix(self._postfix(state), refresh=False)
-        self._bar.update(0)
+        self._draw(state)
 
     def on_evaluate(self, state: RunState, metrics: dict[str, Any]) -> None:
-        self._bar.set_postfix(self._postfix(state))
+        self._draw(state, force=True)
 
     def on_run_end(self, state: RunState) -> None:
-        self._bar.close()
+        self._draw(state, force=True)
+        self.stream.write("\n")
 
     def on_exception(self, state: RunState, error: BaseException) -> None:
-        if self._bar is not None:
-            self._bar.close()
+        self.stream.write("\n")
 
 
 class TextLog(Callback):

@@ -2,7 +2,9 @@
 
 The run folder holds ``config.yaml`` (fully resolved), ``log.txt``, ``metrics.csv``, the mapper's
 artefacts, ``trajectory.txt`` (keyframes, TUM format) and, written last and atomically,
-``results.json``; a failed run leaves ``error.txt`` with the traceback instead.
+``results.json``; a failed run leaves ``error.txt`` with the traceback instead.  Every attempt is
+built in a staging folder and swapped in only when it ends (:mod:`nerfslam.engine.run_folder`), so a
+failed or killed rerun never costs the run that had finished before it.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ import logging
 import platform
 import random
 import resource
-import shutil
 import sys
 import time
 import traceback
@@ -28,7 +29,8 @@ from nerfslam.atomic import atomic_write
 from nerfslam.config.registry import build
 from nerfslam.config.sweep import RunSpec, config_dict
 from nerfslam.engine.callbacks import Callback, RunState
-from nerfslam.engine.loggers import CSVLogger, ProgressBar, TensorBoardLogger, TextLog
+from nerfslam.engine import run_folder
+from nerfslam.engine.loggers import CSVLogger, ProgressLine, TensorBoardLogger, TextLog
 from nerfslam.engine.snapshots import Snapshots
 from nerfslam.engine.trainer import Trainer
 from nerfslam.eval.protocols import Evaluator
@@ -74,16 +76,17 @@ def _attach_log(run_dir: Path) -> logging.Handler:
 
 def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         extra_callbacks: list[Callback] = ()) -> Path:
-    """Execute one run into ``run_dir`` (emptied first) and return ``run_dir``.
+    """Execute one run and swap it in as ``run_dir`` when it finishes; returns ``run_dir``.
 
-    Raises whatever the run raised, after writing ``error.txt``.
+    Raises whatever the run raised, after writing ``error.txt`` into the failed attempt's folder (see
+    :func:`nerfslam.engine.run_folder.keep_failure`).  An interrupted run (Ctrl-C) leaves its staging
+    folder unfinished, for the next attempt to start over.
     """
-    run_dir = Path(run_dir)
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True)
+    final_dir = Path(run_dir)
+    run_dir = run_folder.begin(final_dir)
     handler = _attach_log(run_dir)
     wall_start = time.perf_counter()
+    failed = False
     try:
         cfg = spec.config
         atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config_dict(cfg))))
@@ -92,6 +95,10 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             torch.set_num_threads(cfg.threads)
         device = resolve_device(cfg.device)
         log.info("run %s on %s, config hash %s", spec.run_id, device, spec.config_hash)
+        progress = (ProgressLine(cfg.trainer, spec.label, run_index, run_count)
+                    if cfg.trainer.progress and ProgressLine.wanted() else None)
+        if progress is not None:
+            progress.status(f"loading {cfg.dataset.name} data (a synthetic scene is generated on first use)")
 
         sequence = build("dataset", cfg.dataset)
         covariance = build("covariance", cfg.covariance)
@@ -107,8 +114,8 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         callbacks: list[Callback] = [TextLog(), CSVLogger(), depth_collector]
         if cfg.log.tensorboard and TensorBoardLogger.available():
             callbacks.append(TensorBoardLogger())
-        if cfg.trainer.progress and ProgressBar.wanted():
-            callbacks.append(ProgressBar(cfg.trainer.max_steps))
+        if progress is not None:
+            callbacks.append(progress)
         if cfg.log.snapshot_frames or cfg.log.snapshot_times_s or cfg.log.save_keyframes:
             callbacks.append(Snapshots(mapper, evaluator, cfg.log.snapshot_frames, cfg.log.snapshot_times_s,
                                        cfg.log.save_keyframes))
@@ -133,15 +140,22 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             "peak_rss_mb": peak_rss_mb(), "device": str(device), "versions": versions(),
         }
         atomic_write(run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
-        log.info("results written to %s", run_dir / "results.json")
-        return run_dir
+        log.info("results written to %s", final_dir / "results.json")
+    except KeyboardInterrupt:
+        log.warning("run %s interrupted", spec.run_id)
+        raise
     except BaseException:
+        failed = True
         atomic_write(run_dir / "error.txt", traceback.format_exc())
         log.exception("run %s failed", spec.run_id)
         raise
     finally:
         log.removeHandler(handler)
         handler.close()
+        if failed:
+            run_folder.keep_failure(final_dir, run_dir)
+    run_folder.commit(final_dir, run_dir)
+    return final_dir
 
 
 def _write_trajectory(path: Path, sequence: Any, frame_ids: torch.Tensor, poses: torch.Tensor) -> None:

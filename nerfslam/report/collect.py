@@ -2,7 +2,9 @@
 
 A run is *finished* when its ``results.json`` says ``"status": "ok"``, *failed* when it has an
 ``error.txt`` (or a results.json with another status), and *unfinished* otherwise (still running, or
-killed). Only finished runs enter tables and plots; the other two are listed in ``table.md``.
+killed; its attempt is built in a hidden ``.<run_id>.partial`` folder, see
+:mod:`nerfslam.engine.run_folder`). Only finished runs enter tables and plots; the other two are
+listed in ``table.md``.  A finished run whose rerun failed is *stale*: it stays in the tables, marked.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from nerfslam.engine.run_folder import FAILED_ATTEMPT
 
 PROTOCOLS = ("train_views", "held_out")
 """Evaluation protocols in ``results.json["metrics"]``, in table order (DESIGN.md section 6)."""
@@ -45,6 +49,8 @@ class RunResult:
         curve: ``{column: (R,) float array}`` from ``metrics.csv`` (NaN where a cell is empty): the
             scheduled evaluations, without the final one when there are others (see
             :func:`scheduled_evaluations`); None when the run has no metrics.csv or it has no rows.
+        stale: the last line of the error of a later attempt that failed, when one did: the values
+            are this earlier, finished run's, not the current config's.
     """
 
     run_id: str
@@ -56,6 +62,7 @@ class RunResult:
     wall_s: float | None
     experiment: str | None
     curve: dict[str, np.ndarray] | None
+    stale: str | None = None
 
 
 @dataclasses.dataclass
@@ -159,6 +166,7 @@ def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
                 metrics[protocol] = values
     timing = data.get("timing") or {}
     curve_path = run_dir / "metrics.csv"
+    failed_attempt = run_dir / FAILED_ATTEMPT / "error.txt"
     return RunResult(
         run_id=str(data["run_id"]),
         variant=str(data["variant"]),
@@ -169,6 +177,7 @@ def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
         wall_s=_number(timing.get("wall_s")),
         experiment=data.get("experiment"),
         curve=scheduled_evaluations(read_curve(curve_path)) if curve_path.is_file() else None,
+        stale=_last_error_line(failed_attempt) if failed_attempt.is_file() else None,
     )
 
 
@@ -183,7 +192,11 @@ def collect_runs(exp_dir: Path) -> Sweep:
     if not runs_dir.is_dir():
         raise FileNotFoundError(f"no run folders: {runs_dir} does not exist")
     runs, failed, unfinished = [], [], []
-    for run_dir in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
+    folders = sorted(p for p in runs_dir.iterdir() if p.is_dir())
+    # An attempt in progress (or killed) with no folder of its own yet: ".<run_id>.partial".
+    unfinished += [p.name[1:].removesuffix(".partial") for p in folders if p.name.startswith(".")
+                   and p.name.endswith(".partial") and not (runs_dir / p.name[1:].removesuffix(".partial")).exists()]
+    for run_dir in (p for p in folders if not p.name.startswith(".")):
         results_path, error_path = run_dir / "results.json", run_dir / "error.txt"
         data = _read_results(results_path) if results_path.is_file() else None
         if data is not None and data.get("status", "ok") == "ok":

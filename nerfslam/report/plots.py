@@ -93,6 +93,7 @@ def convergence_figure(runs: list[RunResult], title: str | None = None) -> Figur
     time_axis = _time_axis(runs)
     any_held_out = False
     for ax, (ylabel, train_col, held_col) in zip(axes, PANELS):
+        last_iter = 0.0
         for i, variant in enumerate(variants):
             mine = [r.curve for r in runs if r.variant == variant and r.curve is not None]
             for column, style in ((train_col, _TRAIN_STYLE), (held_col, _HELD_OUT_STYLE)):
@@ -103,6 +104,11 @@ def convergence_figure(runs: list[RunResult], title: str | None = None) -> Figur
                 # Markers only where points are few enough to tell apart (and a lone point is visible).
                 marker_style = style if mean[0].size <= 25 else {**style, "marker": None}
                 ax.plot(*mean, color=colors[i % len(colors)], linewidth=1.8, markersize=5, **marker_style)
+                last_iter = max(last_iter, float(np.nanmax(mean[0])))
+        # Iterations from 0, so that a short run's one or two evaluations sit where they happened
+        # rather than alone in the middle of an axis autoscaled around them.
+        ax.set_xlim(0, 1.08 * last_iter if last_iter > 0 else 1)
+        ax.margins(y=0.15)
         ax.set_xlabel("Iter [-]")
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)

@@ -25,6 +25,8 @@ PROTOCOL_CAPTIONS = {
 
 AVERAGE = "Avg."
 MISSING = "—"
+STALE_MARK = "†"
+"""After a cell (and an average) that holds a run whose rerun failed: see "Stale results" in table.md."""
 DECIMALS = 2
 
 
@@ -60,6 +62,7 @@ class ProtocolTable:
         scenes: scene names in sweep order (columns, before ``Avg.``).
         values: ``{(method, metric_key, column): mean}``; absent where no run has the value.
         runs_per_cell: ``{(method, scene): number of runs averaged}``.
+        stale: ``(method, scene)`` cells holding a stale run (one whose rerun failed).
     """
 
     protocol: str
@@ -67,6 +70,11 @@ class ProtocolTable:
     scenes: list[str]
     values: dict[tuple[str, str, str], float]
     runs_per_cell: dict[tuple[str, str], int]
+    stale: set[tuple[str, str]] = dataclasses.field(default_factory=set)
+
+    def is_stale(self, method: str, column: str) -> bool:
+        """Whether the cell (or, for ``Avg.``, any cell of the method) holds a stale run."""
+        return any((method, s) in self.stale for s in (self.scenes if column == AVERAGE else [column]))
 
     @property
     def columns(self) -> list[str]:
@@ -113,7 +121,8 @@ def build_tables(runs: list[RunResult]) -> list[ProtocolTable]:
                 per_scene = [values.get((method, row.key, s)) for s in scenes]
                 if all(v is not None for v in per_scene):
                     values[(method, row.key, AVERAGE)] = sum(per_scene) / len(per_scene)
-        tables.append(ProtocolTable(protocol, methods, scenes, values, counts))
+        stale = {(r.variant, r.scene) for r in evaluated if r.stale}
+        tables.append(ProtocolTable(protocol, methods, scenes, values, counts, stale))
     return tables
 
 
@@ -163,9 +172,16 @@ def to_markdown(tables: list[ProtocolTable], sweep: Sweep) -> str:
                 cells = []
                 for column in table.columns:
                     text = _format(table.values.get((method, row.key, column)))
-                    cells.append(f"**{text}**" if table.is_best(method, row, column) else text)
+                    text = f"**{text}**" if table.is_best(method, row, column) else text
+                    cells.append(text + STALE_MARK if table.is_stale(method, column) else text)
                 name = f"**{_md_escape(method)}**" if i == 0 else ""
                 out.append(f"| {name} | {row.label} {arrow} | " + " | ".join(cells) + " |")
+        out.append("")
+    stale = [r for r in sweep.runs if r.stale]
+    if stale:
+        out += ["## Stale results", "", f"Cells marked {STALE_MARK} show an earlier finished run: its rerun failed "
+                "(error in `runs/<run_id>/failed_attempt/error.txt`).", ""]
+        out += [f"- `{r.run_id}`: {r.stale}" for r in stale]
         out.append("")
     if sweep.failed:
         out += ["## Failed runs", ""]

@@ -71,12 +71,19 @@ def test_transforms_opengl_axes_and_camera_angle(tiny_scene, tmp_path):
     assert back.intrinsics.width == 64 and back.intrinsics.fy == pytest.approx(source.intrinsics.fx)
 
 
-def test_replica_defaults_without_cam_params(scene_copy):
+def test_replica_without_cam_params_needs_intrinsics_or_the_replica_default(scene_copy):
+    native = replica(scene_copy).native_intrinsics
     (scene_copy / "cam_params.json").unlink()
-    sequence = replica(scene_copy)
+    with pytest.raises(DataError, match=r"no cam_params.json.*dataset.camera=replica_default"):
+        replica(scene_copy)
+    sequence = build("dataset", ReplicaConfig(name="replica", path=str(scene_copy), camera="replica_default"))
     assert (sequence.native_intrinsics.width, sequence.native_intrinsics.fx) == (REPLICA_CAMERA["w"], 600.0)
     with pytest.raises(DataError, match="intrinsics are for 1200x680"):
         sequence[0]
+    given = build("dataset", ReplicaConfig(name="replica", path=str(scene_copy), fx=native.fx, fy=native.fy,
+                                           cx=native.cx, cy=native.cy, image_width=native.width,
+                                           image_height=native.height))
+    assert given.native_intrinsics == native and given[0].rgb.shape[:2] == (native.height, native.width)
 
 
 def test_tum_trajectory_round_trip_and_evo(tmp_path):

@@ -2,8 +2,10 @@
 
 A scene folder holds ``results/frame%06d.jpg`` (or ``.png``), ``results/depth%06d.png`` (uint16,
 metres x ``scale``), ``traj.txt`` (one row-major 4x4 camera-to-world per line, OpenCV axes), and
-optionally ``cam_params.json`` (``{"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}``), looked
-up in the scene folder, then its parent; Replica's own camera when absent.  The ground-truth mesh is
+``cam_params.json`` (``{"camera": {"w", "h", "fx", "fy", "cx", "cy", "scale"}}``), looked up in the
+scene folder, then its parent.  Without one, the intrinsics must be given (``dataset.fx, fy, cx, cy``,
+``image_width``, ``image_height``, ``depth_scale``) or ``dataset.camera: replica_default`` chosen (iMAP's
+Replica renders): a silent default would be wrong for any other camera.  The ground-truth mesh is
 ``mesh.ply`` in the scene folder or ``<scene>_mesh.ply`` beside it (NICE-SLAM's naming).
 """
 
@@ -14,25 +16,37 @@ import json
 import re
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
+from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import register
 from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
-from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
+from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
 from nerfslam.data.types import Frame
 from nerfslam.geometry.camera import Intrinsics
 
 REPLICA_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
-"""The camera of iMAP's Replica renders, used when no ``cam_params.json`` is found."""
+"""The camera of iMAP's Replica renders (``dataset.camera: replica_default``)."""
 _FRAME = re.compile(r"frame(\d+)\.(jpg|png)$")
 
 
 @dataclasses.dataclass
-class ReplicaConfig(DatasetConfig):
+class ReplicaConfig(PinholeDatasetConfig):
     """A scene folder in the Replica layout."""
+
+    camera: Literal["cam_params", "replica_default"] = "cam_params"
+    """Where the intrinsics come from when no explicit fx, fy, cx, cy are given: ``cam_params.json``
+    (an error when there is none) or iMAP's Replica camera (1200x680, f = 600, depth / 6553.5)."""
+    image_width: int = REPLICA_CAMERA["w"]
+    """Width of the files (with explicit intrinsics)."""
+    image_height: int = REPLICA_CAMERA["h"]
+    """Height of the files (with explicit intrinsics)."""
+    depth_scale: float = REPLICA_CAMERA["scale"]
+    """Depth PNG units per metre (with explicit intrinsics; cam_params.json carries its own)."""
 
     fps: float = 30.0
     """Frame rate the renders stand for (the layout has no timestamps): timestamp = index / fps."""
@@ -60,7 +74,7 @@ class ReplicaDataset(Sequence):
         if not root.is_dir() or not (config.path or config.root):
             key = "dataset.root / dataset.scene" if config.root else "dataset.path"
             raise DataError(f"{root}: dataset folder not found ({key})")
-        intrinsics, scale = read_cam_params(root)
+        intrinsics, scale = replica_camera(config, root)
         rgb, depth = _list_frames(root)
         poses = read_replica_trajectory(root / "traj.txt")
         if len(poses) != len(rgb):
@@ -71,15 +85,31 @@ class ReplicaDataset(Sequence):
                          fps=config.fps, mesh_path=mesh)
 
 
-def read_cam_params(root: Path) -> tuple[Intrinsics, float]:
-    """Intrinsics and depth scale from ``cam_params.json`` in ``root`` or its parent (Replica's
-    defaults where neither has one)."""
-    for path in (root / "cam_params.json", root.parent / "cam_params.json"):
-        if path.is_file():
-            break
-    else:
+def replica_camera(config: ReplicaConfig, root: Path) -> tuple[Intrinsics, float]:
+    """Intrinsics and depth scale (PNG units per metre): explicit ones from the config, else Replica's
+    own camera when ``camera: replica_default``, else ``cam_params.json`` in ``root`` or its parent.
+
+    Raises:
+        DataError: no explicit intrinsics, ``camera: cam_params`` and no cam_params.json.
+    """
+    explicit = config.explicit_intrinsics()
+    if explicit is not None:
+        if not config.depth_scale > 0:
+            raise ConfigError(f"dataset.depth_scale must be positive, got {config.depth_scale}")
+        return explicit, config.depth_scale
+    if config.camera == "replica_default":
         camera = REPLICA_CAMERA
         return Intrinsics(camera["fx"], camera["fy"], camera["cx"], camera["cy"], camera["w"], camera["h"]), camera["scale"]
+    for path in (root / "cam_params.json", root.parent / "cam_params.json"):
+        if path.is_file():
+            return read_cam_params(path)
+    raise DataError(f"{root}: no cam_params.json here or in {root.parent}; give the intrinsics (dataset.fx, fy, "
+                    f"cx, cy, image_width, image_height, depth_scale) or set dataset.camera=replica_default for "
+                    f"iMAP's Replica camera")
+
+
+def read_cam_params(path: Path) -> tuple[Intrinsics, float]:
+    """Intrinsics and depth scale from the ``cam_params.json`` at ``path``."""
     try:
         camera = json.loads(path.read_text())["camera"]
         values = {key: float(camera[key]) for key in ("w", "h", "fx", "fy", "cx", "cy")}

@@ -29,7 +29,7 @@ from nerfslam.config.registry import register
 from nerfslam.data.checks import check_increasing, check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
-from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
+from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
 from nerfslam.data.types import Frame
 from nerfslam.geometry.camera import Intrinsics
 
@@ -49,20 +49,12 @@ QUATERNION_TOLERANCE = 1e-3
 
 
 @dataclasses.dataclass
-class TUMConfig(DatasetConfig):
+class TUMConfig(PinholeDatasetConfig):
     """A TUM RGB-D sequence folder."""
 
     camera: Literal["auto", "fr1", "fr2", "fr3", "ros"] = "auto"
-    """Intrinsics preset; ``auto`` reads fr1/fr2/fr3 from the folder name (freiburg1, fr1, ...)."""
-    fx: float = 0.0
-    """Explicit intrinsics (pixels) replacing the preset; give all of fx, fy, cx, cy (0 = preset)."""
-    fy: float = 0.0
-    cx: float = 0.0
-    cy: float = 0.0
-    image_width: int = 640
-    """Width of the files (with explicit intrinsics)."""
-    image_height: int = 480
-    """Height of the files (with explicit intrinsics)."""
+    """Intrinsics preset when no explicit fx, fy, cx, cy are given; ``auto`` reads fr1/fr2/fr3 from
+    the folder name (freiburg1, fr1, ...)."""
     associate_tolerance: float = 0.02
     """Largest rgb-to-depth time difference (s) when pairing without associations.txt."""
     pose_tolerance: float = 0.02
@@ -105,11 +97,9 @@ class TUMDataset(Sequence):
 
 def tum_intrinsics(config: TUMConfig, root: Path) -> Intrinsics:
     """Explicit intrinsics when given, else the preset (``auto``: from the folder name)."""
-    explicit = (config.fx, config.fy, config.cx, config.cy)
-    if any(explicit):
-        if not all(explicit):
-            raise ConfigError("dataset.fx, fy, cx, cy: give all four explicit intrinsics, or none")
-        return Intrinsics(*explicit, config.image_width, config.image_height)
+    explicit = config.explicit_intrinsics()
+    if explicit is not None:
+        return explicit
     camera = config.camera
     if camera == "auto":
         match = re.search(r"(?:freiburg|fr)([123])", root.name.lower())

@@ -9,7 +9,7 @@ import trimesh
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.mapping.base import Render
 
-try:  # Embree (the `fast` extra): builds and casts in a fraction of trimesh's own time
+try:  # Embree (a dependency on x86-64): builds and casts in a fraction of trimesh's own time
     from embreex import rtcore_scene
     from embreex.mesh_construction import TriangleMesh as EmbreeTriangles
 except ImportError:  # pragma: no cover - depends on the install

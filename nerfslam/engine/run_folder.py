@@ -1,0 +1,90 @@
+"""Run folders that a rerun never destroys: a run is built beside its folder and swapped in when done.
+
+    runs/<run_id>/                  the last finished run (or the last failure, when none finished)
+    runs/.<run_id>.partial/         the attempt in progress; a killed attempt's is removed by the next
+    runs/<run_id>/failed_attempt/   the newest attempt's folder, error.txt in it, when it failed after
+                                    an earlier attempt had finished: that run stays, marked stale
+    runs/.<run_id>.previous/        an older run, for the instant between the two renames of a swap
+
+A swap is two renames (the old folder aside, the new one in); :func:`begin` repairs a swap that a
+kill cut between them, so a finished run is always found under its name, or under ``.previous``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+FAILED_ATTEMPT = "failed_attempt"
+"""Folder inside a finished run that holds a later attempt which failed (its error.txt, log.txt)."""
+
+
+def staging_dir(run_dir: Path) -> Path:
+    """The hidden sibling in which an attempt at ``run_dir`` is built."""
+    return run_dir.parent / f".{run_dir.name}.partial"
+
+
+def _previous_dir(run_dir: Path) -> Path:
+    return run_dir.parent / f".{run_dir.name}.previous"
+
+
+def finished_hash(run_dir: Path) -> str | None:
+    """The config hash of the finished run in ``run_dir`` (a results.json with status ok), else None."""
+    try:
+        data = json.loads((Path(run_dir) / "results.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return data.get("config_hash") if isinstance(data, dict) and data.get("status", "ok") == "ok" else None
+
+
+def begin(run_dir: Path) -> Path:
+    """Repair an interrupted swap, drop a killed attempt's leftovers and return a new, empty staging
+    folder for ``run_dir``; ``run_dir`` itself is left as it is."""
+    run_dir = Path(run_dir)
+    previous = _previous_dir(run_dir)
+    if previous.exists():
+        if run_dir.exists():  # the swap's second rename happened: the old run is garbage
+            shutil.rmtree(previous)
+        else:  # killed between the renames: put the old run back
+            os.replace(previous, run_dir)
+    stage = staging_dir(run_dir)
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir(parents=True)
+    return stage
+
+
+def commit(run_dir: Path, stage: Path) -> None:
+    """Swap the finished attempt ``stage`` in as ``run_dir``; the old ``run_dir`` is deleted after."""
+    run_dir = Path(run_dir)
+    previous = _previous_dir(run_dir)
+    if run_dir.exists():
+        os.replace(run_dir, previous)
+    os.replace(stage, run_dir)
+    shutil.rmtree(previous, ignore_errors=True)
+
+
+def keep_failure(run_dir: Path, stage: Path) -> Path:
+    """Keep the failed attempt ``stage`` without losing a finished run; returns where it went.
+
+    After a finished run it goes inside it, as :data:`FAILED_ATTEMPT`; otherwise it replaces
+    ``run_dir`` (nothing, or an older failure, was there).
+    """
+    run_dir = Path(run_dir)
+    if finished_hash(run_dir) is None:
+        commit(run_dir, stage)
+        return run_dir
+    target = run_dir / FAILED_ATTEMPT
+    if target.exists():
+        shutil.rmtree(target)
+    os.replace(stage, target)
+    return target
+
+
+def error_file(run_dir: Path) -> Path:
+    """Where the newest failure of ``run_dir`` left its error.txt."""
+    run_dir = Path(run_dir)
+    nested = run_dir / FAILED_ATTEMPT / "error.txt"
+    return nested if nested.is_file() else run_dir / "error.txt"
