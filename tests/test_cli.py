@@ -1,12 +1,8 @@
-"""The nerfslam-exp command line: help, dry runs, config errors, and a sweep that survives SIGKILL."""
+"""The nerfslam-exp command line: help, dry runs, config errors (faults and kills: test_faults.py)."""
 
-import json
-import os
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import pytest
 
@@ -65,32 +61,6 @@ def test_misspelt_key_exits_nonzero_naming_key_and_suggestion(experiment, capsys
     assert main([str(experiment), "mapper.rat=0.5", "--dry-run"]) != 0
     err = capsys.readouterr().err
     assert "mapper.rat" in err and "did you mean rate?" in err and "command line" in err
-
-
-def test_sweep_killed_with_sigkill_resumes(experiment, tmp_path):
-    out = tmp_path / "out"
-    slow = ["dataset.sleep_s=0.15"]  # ~1.5 s of frame reading per run: time to kill it mid-sweep
-    process = subprocess.Popen([sys.executable, "-m", "nerfslam.cli", str(experiment), *slow, "--out", str(out)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    first = out / "runs" / "no-depth" / "results.json"
-    deadline = time.time() + 120
-    while not first.exists() and time.time() < deadline:
-        time.sleep(0.05)
-    assert first.exists(), "the first run never finished"
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    time.sleep(0.5)
-    finished_before = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("runs/*/results.json")}
-    assert "weighted-depth" not in finished_before
-    result = nerfslam_exp(experiment, *slow, "--out", out)
-    assert result.returncode == 0, result.stderr
-    for run_id, mtime in finished_before.items():
-        assert (out / "runs" / run_id / "results.json").stat().st_mtime_ns == mtime
-        assert f"skip {run_id}" in result.stdout
-    for run_id in ("no-depth", "raw-depth", "weighted-depth"):
-        assert json.loads((out / "runs" / run_id / "results.json").read_text())["status"] == "ok"
-    assert (out / "table.md").is_file() and (out / "table.csv").is_file()
-    assert not list(out.rglob(".*.tmp*"))
 
 
 def test_failed_run_gives_nonzero_exit_and_names_it(experiment, tmp_path):

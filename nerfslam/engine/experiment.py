@@ -50,6 +50,7 @@ def _run_locked(experiment: Experiment, runs: list[RunSpec], out: Path, jobs: in
     todo, outcomes = [], []
     for spec in runs:
         run_dir = out / "runs" / spec.run_id
+        run_folder.recover(run_dir)  # safe under the lock: no other sweep is mid-swap here
         if not force and is_finished(spec, run_dir):
             echo(f"skip {spec.run_id} ({spec.label}): finished")
             outcomes.append(Outcome(spec.run_id, True, "skipped"))

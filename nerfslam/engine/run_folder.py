@@ -6,7 +6,7 @@
                                     an earlier attempt had finished: that run stays, marked stale
     runs/.<run_id>.previous/        an older run, for the instant between the two renames of a swap
 
-A swap is two renames (the old folder aside, the new one in); :func:`begin` repairs a swap that a
+A swap is two renames (the old folder aside, the new one in); :func:`recover` repairs a swap that a
 kill cut between them, so a finished run is always found under its name, or under ``.previous``.
 """
 
@@ -39,9 +39,8 @@ def finished_hash(run_dir: Path) -> str | None:
     return data.get("config_hash") if isinstance(data, dict) and data.get("status", "ok") == "ok" else None
 
 
-def begin(run_dir: Path) -> Path:
-    """Repair an interrupted swap, drop a killed attempt's leftovers and return a new, empty staging
-    folder for ``run_dir``; ``run_dir`` itself is left as it is."""
+def recover(run_dir: Path) -> None:
+    """Finish or undo a swap that a kill cut short, so that ``run_dir`` is whole again."""
     run_dir = Path(run_dir)
     previous = _previous_dir(run_dir)
     if previous.exists():
@@ -49,6 +48,13 @@ def begin(run_dir: Path) -> Path:
             shutil.rmtree(previous)
         else:  # killed between the renames: put the old run back
             os.replace(previous, run_dir)
+
+
+def begin(run_dir: Path) -> Path:
+    """:func:`recover` ``run_dir``, drop a killed attempt's leftovers and return a new, empty
+    staging folder for it; ``run_dir`` itself is left as it is."""
+    run_dir = Path(run_dir)
+    recover(run_dir)
     stage = staging_dir(run_dir)
     if stage.exists():
         shutil.rmtree(stage)
