@@ -30,8 +30,17 @@ SOURCE = Path(__file__).with_name("_kernels") / "hashgrid.c"
 CFLAGS = (("-O3", "-ffp-contract=off", "-fopenmp", "-shared", "-fPIC"), ("-O3", "-ffp-contract=off", "-shared", "-fPIC"))
 """Compiler flags, tried in turn: the second builds a single-threaded kernel for compilers without
 OpenMP (Apple's clang).  No ``-march=native``: a cache folder shared by different machines must stay
-loadable on all of them, so the kernel picks its AVX-512 forward at run time.  No fused multiply-adds
-(``-ffp-contract=off``): baseline x86-64 has none, and the vector forward must round as the scalar one."""
+loadable on all of them, so the kernel picks its vector path (AVX-512 or AVX2) at run time.  No fused
+multiply-adds (``-ffp-contract=off``): baseline x86-64 has none, and the vector paths must round as
+the scalar one."""
+
+SIMD_PATHS = ("scalar", "avx2", "avx512")
+"""The kernel's paths for float tables with two features per level, narrowest first (the C kernel's
+``SIMD_SCALAR``, ``SIMD_AVX2``, ``SIMD_AVX512``); the widest the CPU runs serves unless capped."""
+
+SIMD_ENV = "NERFSLAM_HASHGRID_SIMD"
+"""Environment variable that caps the path when the kernel loads (``scalar``, ``avx2``, ``avx512``):
+how a machine with AVX-512 tests and measures what a CPU without it runs."""
 
 KERNEL_DTYPES = (torch.float32, torch.float64)
 """Table/point dtypes the kernel is built for."""
@@ -120,20 +129,42 @@ def load_kernel() -> ctypes.CDLL | None:
                 raise RuntimeError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r})")
             lib = ctypes.CDLL(str(_build_cached(compiler)))
             _declare(lib)
+            requested = os.environ.get(SIMD_ENV)
+            if requested:
+                lib.hashgrid_simd(_path_index(requested, SIMD_ENV))
         except (OSError, RuntimeError, AttributeError) as exc:
             error = str(exc)
         _state["lib"], _state["error"] = lib, error
         return lib
 
 
-def simd(enabled: bool | None = None) -> bool:
-    """Whether the kernel's AVX-512 forward and point gradient serve float tables with 2 features per
-    level (x86-64 CPUs with AVX-512; bit-identical to the scalar loops); ``enabled`` turns them off or
-    back on first (for tests and benchmarks).  False without a kernel."""
+def _path_index(name: str, source: str) -> int:
+    if name not in SIMD_PATHS:
+        raise ValueError(f"{source}: expected one of {', '.join(SIMD_PATHS)}, got {name!r}")
+    return SIMD_PATHS.index(name)
+
+
+def simd_path(cap: str | None = None) -> str:
+    """The path that serves float tables with 2 features per level (vector paths are bit-identical to
+    the scalar loops): the widest this CPU runs, at most ``cap`` when given (which stays in force, for
+    tests and benchmarks; ``"avx512"`` lifts it).  ``"scalar"`` without a kernel."""
     lib = load_kernel()
     if lib is None:
-        return False
-    return bool(lib.hashgrid_simd(-1 if enabled is None else int(enabled)))
+        return "scalar"
+    return SIMD_PATHS[lib.hashgrid_simd(-1 if cap is None else _path_index(cap, "simd_path"))]
+
+
+def simd_paths() -> tuple[str, ...]:
+    """Every path this CPU can run, narrowest first."""
+    lib = load_kernel()
+    if lib is None:
+        return ("scalar",)
+    current = lib.hashgrid_simd(-1)
+    try:
+        widest = lib.hashgrid_simd(len(SIMD_PATHS) - 1)
+    finally:
+        lib.hashgrid_simd(current)
+    return SIMD_PATHS[: widest + 1]
 
 
 def kernel_error() -> str | None:

@@ -1,5 +1,6 @@
 """HashGrid: the fused CPU kernel against the plain PyTorch reference, and the encoding's own properties."""
 
+import os
 import pickle
 import warnings
 
@@ -261,31 +262,47 @@ def test_plain_path_casts_to_the_asked_dtype():
     assert torch.equal(features, grid(points).to(torch.bfloat16))
 
 
-@pytest.mark.skipif(not hashgrid_fused.simd(), reason="no AVX-512 kernels on this CPU")
+@pytest.mark.parametrize("path", [p for p in hashgrid_fused.SIMD_PATHS if p != "scalar"])
 @pytest.mark.parametrize("config", [SMALL, {}], ids=["small", "default"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_vector_kernels_are_bit_identical_to_the_scalar_loops(config, dtype):
+def test_vector_kernels_are_bit_identical_to_the_scalar_loops(path, config, dtype):
+    if path not in hashgrid_fused.simd_paths():
+        pytest.skip(f"this CPU cannot run the {path} kernels")
     fused, _ = pair(**config)
     with torch.no_grad():  # exact ties between bfloat16 neighbours, one to round down and one up (to even)
         fused.table[0::2, 0], fused.table[0::2, 1] = 1 + 2**-8, 1 + 3 * 2**-8
     # The cube's corners first, which read single rows (ties included), then 3015 points: full blocks
-    # of 16 and a scalar tail, the faces at exactly 0 and 1 and the points outside the cube among them.
+    # of 16 (or 8) and a scalar tail, the faces at exactly 0 and 1 and the points outside the cube among them.
     points = sample_points(3000).roll(8 + 12 + 3, 0)
     points[5 + 8, 1] = float("nan")
     grad_out = torch.randn(points.shape[0], fused.output_dim, generator=torch.Generator().manual_seed(4)).to(dtype)
     bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16}[dtype]
     try:
         results = {}
-        for vector in (True, False):
-            assert hashgrid_fused.simd(vector) == vector
+        for cap in (path, "scalar"):
+            assert hashgrid_fused.simd_path(cap) == cap
             x = points.clone().requires_grad_(True)
             features = fused(x, dtype=dtype)
             features.backward(grad_out)
-            results[vector] = features.detach(), x.grad
+            results[cap] = features.detach(), x.grad
     finally:
-        hashgrid_fused.simd(True)
-    (features, point_grad), (scalar_features, scalar_point_grad) = results[True], results[False]
+        hashgrid_fused.simd_path("avx512")
+    (features, point_grad), (scalar_features, scalar_point_grad) = results[path], results["scalar"]
     assert bool(features[13].isnan().all()) and not features[14:].isnan().any()
     assert torch.equal(features.view(bits), scalar_features.view(bits))
     assert point_grad[14:].abs().max() > 1e-2 and (point_grad[20:23] == 0).any()  # clamped outside the cube
     assert torch.equal(point_grad.view(torch.int32), scalar_point_grad.view(torch.int32))
+
+
+def test_simd_environment_variable_caps_the_path_at_load(tmp_path):
+    import subprocess
+    import sys
+
+    code = "from nerfslam.mapping.nerf import hashgrid_fused as h; print(h.simd_path(), h.simd_paths()[-1])"
+    env = {**os.environ, hashgrid_fused.SIMD_ENV: "scalar"}
+    capped, widest = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                    check=True).stdout.split()
+    assert capped == "scalar" and widest == hashgrid_fused.simd_paths()[-1]
+    env[hashgrid_fused.SIMD_ENV] = "avx3"
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert result.returncode != 0 and f"{hashgrid_fused.SIMD_ENV}: expected one of scalar, avx2, avx512" in result.stderr

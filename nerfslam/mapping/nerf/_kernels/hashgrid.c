@@ -78,9 +78,9 @@ INLINE uint16_t f32_to_bf16(float f) {
 #define AS_IS(x) (x)
 
 /* Generates the kernels for table type T with out/grad_out type G, read by LOAD and written by STORE.
- * SIMD_FORWARD(points, table, out, n, l, num_levels, lv) and SIMD_BACKWARD_POINTS(points, table,
- * grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points when
- * simd_serves() and return how many (0: none, the scalar loop does all). */
+ * SIMD_FORWARD(path, points, table, out, n, l, num_levels, lv) and SIMD_BACKWARD_POINTS(path,
+ * points, table, grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points
+ * on the vector path simd_serves() chose and return how many (0: none, the scalar loop does all). */
 #define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS)                \
     INLINE T clamp01_##SUFFIX(T v) { return v < (T)0 ? (T)0 : (v > (T)1 ? (T)1 : v); }                     \
                                                                                                            \
@@ -157,7 +157,7 @@ INLINE uint16_t f32_to_bf16(float f) {
         for (int64_t j = 0; j < num_levels; j++) {                                                         \
             int64_t l = num_levels - 1 - j;                                                                \
             level_t lv = make_level(resolution, offset, dense, l);                                         \
-            int64_t done = simd ? SIMD_FORWARD(points, table, out, n, l, num_levels, &lv) : 0;             \
+            int64_t done = simd ? SIMD_FORWARD(simd, points, table, out, n, l, num_levels, &lv) : 0;       \
             const T *rest = points + 3 * done;                                                             \
             G *rest_out = out + done * num_levels * F;                                                     \
             if (F == 2) forward_level_##SUFFIX(rest, table, rest_out, n - done, l, num_levels, &lv, 2);    \
@@ -236,8 +236,8 @@ INLINE uint16_t f32_to_bf16(float f) {
             for (int64_t j = 0; j < num_levels; j++) {                                                     \
                 int64_t l = num_levels - 1 - j;                                                            \
                 level_t lv = make_level(resolution, offset, dense, l);                                     \
-                int64_t done = simd ? SIMD_BACKWARD_POINTS(points, table, grad_out, mine, n, l, num_levels, \
-                                                           &lv) : 0;                                       \
+                int64_t done = simd ? SIMD_BACKWARD_POINTS(simd, points, table, grad_out, mine, n, l,      \
+                                                           num_levels, &lv) : 0;                           \
                 const T *rest = points + 3 * done;                                                         \
                 const G *rest_grad = grad_out + done * num_levels * F;                                     \
                 if (F == 2)                                                                                \
@@ -250,18 +250,21 @@ INLINE uint16_t f32_to_bf16(float f) {
         }                                                                                                  \
     }
 
-/* ---- AVX-512 forward and point gradient (x86-64, GCC or clang; chosen at run time) ------------- */
+/* ---- AVX-512 and AVX2 forward and point gradient (x86-64, GCC or clang; chosen at run time) ---- */
 
-/* Points ahead whose corner rows the vector kernels prefetch: a multiple of their 16. */
+/* Points ahead whose corner rows the vector kernels prefetch: a multiple of their 16 and 8. */
 #define SIMD_PREFETCH_AHEAD 64
 
-static int simd_requested = 1;
+/* The vector paths, narrowest first: a request caps the path at one of them. */
+#define SIMD_SCALAR 0
+#define SIMD_AVX2 1
+#define SIMD_AVX512 2
+
+static int simd_requested = SIMD_AVX512;
 
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
 #define SIMD_TARGET __attribute__((target("avx512f")))
-
-static int simd_supported(void) { return __builtin_cpu_supports("avx512f"); }
 
 /* Rows (8 x 16 lanes, as in corners_f32) and fractions (3 x 16) of points p[0 .. 16). */
 SIMD_TARGET INLINE void corners16(const float *p, const level_t *lv, __m512i row[8], __m512 frac[3]) {
@@ -422,16 +425,193 @@ SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, con
     return 16 * blocks;
 }
 
-#define SIMD_FORWARD_F32(points, table, out, n, l, num_levels, lv) \
-    forward_level_avx512(points, table, out, n, l, num_levels, lv, 0)
-#define SIMD_FORWARD_F32_BF16(points, table, out, n, l, num_levels, lv) \
-    forward_level_avx512(points, table, out, n, l, num_levels, lv, 1)
-#define SIMD_BACKWARD_POINTS_F32(points, table, grad_out, grad_points, n, l, num_levels, lv) \
-    backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, 0)
-#define SIMD_BACKWARD_POINTS_F32_BF16(points, table, grad_out, grad_points, n, l, num_levels, lv) \
-    backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, 1)
+/* ---- AVX2 forward and point gradient: the same steps as the AVX-512 ones, 8 lanes at a time ---- */
+#define AVX2_TARGET __attribute__((target("avx2,fma")))
+
+/* Rows (8 x 8 lanes) and fractions (3 x 8) of points p[0 .. 8), as corners16 for 8 lanes. */
+AVX2_TARGET INLINE void corners8(const float *p, const level_t *lv, __m256i row[8], __m256 frac[3]) {
+    const __m256i xyz = _mm256_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21), one = _mm256_set1_epi32(1);
+    const __m256 zero_f = _mm256_setzero_ps(), one_f = _mm256_set1_ps(1.0f), res = _mm256_set1_ps((float)lv->res);
+    __m256i c[3];
+    for (int a = 0; a < 3; a++) {
+        __m256 v = _mm256_i32gather_ps(p + a, xyz, 4);
+        /* max/min return their second operand for NaN: NaN stays NaN, as in clamp01_f32. */
+        v = _mm256_min_ps(one_f, _mm256_max_ps(zero_f, v));
+        __m256 s = _mm256_mul_ps(v, res);
+        /* NaN converts to INT_MIN and clamps to corner 0, keeping a NaN fraction, as axis_f32 does. */
+        c[a] = _mm256_min_epi32(_mm256_max_epi32(_mm256_cvttps_epi32(s), _mm256_setzero_si256()),
+                                _mm256_set1_epi32((int)(lv->res - 1)));
+        frac[a] = _mm256_sub_ps(s, _mm256_cvtepi32_ps(c[a]));
+    }
+    const __m256i offset = _mm256_set1_epi32((int)lv->offset);
+    if (lv->dense) {
+        const __m256i sy = _mm256_set1_epi32((int)lv->stride_y), sz = _mm256_set1_epi32((int)lv->stride_z);
+        __m256i base = _mm256_add_epi32(_mm256_add_epi32(offset, c[0]),
+                                        _mm256_add_epi32(_mm256_mullo_epi32(c[1], sy), _mm256_mullo_epi32(c[2], sz)));
+        for (int k = 0; k < 8; k++) {
+            __m256i r = base;
+            if (k & 1) r = _mm256_add_epi32(r, one);
+            if (k & 2) r = _mm256_add_epi32(r, sy);
+            if (k & 4) r = _mm256_add_epi32(r, sz);
+            row[k] = r;
+        }
+    } else {
+        const __m256i py = _mm256_set1_epi32((int)(uint32_t)PRIME_Y), pz = _mm256_set1_epi32((int)(uint32_t)PRIME_Z);
+        const __m256i mask = _mm256_set1_epi32((int)lv->mask);
+        __m256i hx[2] = {c[0], _mm256_add_epi32(c[0], one)};
+        __m256i hy[2] = {_mm256_mullo_epi32(c[1], py), _mm256_mullo_epi32(_mm256_add_epi32(c[1], one), py)};
+        __m256i hz[2] = {_mm256_mullo_epi32(c[2], pz), _mm256_mullo_epi32(_mm256_add_epi32(c[2], one), pz)};
+        for (int k = 0; k < 8; k++) {
+            __m256i h = _mm256_xor_si256(_mm256_xor_si256(hx[k & 1], hy[(k >> 1) & 1]), hz[k >> 2]);
+            row[k] = _mm256_add_epi32(offset, _mm256_and_si256(h, mask));
+        }
+    }
+}
+
+/* bfloat16 bits of x in the low 16 bits of each lane, as bf16_bits16. */
+AVX2_TARGET INLINE __m256i bf16_bits8(__m256 x) {
+    __m256i b = _mm256_castps_si256(x);
+    __m256i round = _mm256_add_epi32(_mm256_set1_epi32(0x7fff), _mm256_and_si256(_mm256_srli_epi32(b, 16), _mm256_set1_epi32(1)));
+    __m256i r = _mm256_srli_epi32(_mm256_add_epi32(b, round), 16);
+    __m256i nan = _mm256_cmpgt_epi32(_mm256_and_si256(b, _mm256_set1_epi32(0x7fffffff)), _mm256_set1_epi32(0x7f800000));
+    return _mm256_blendv_epi8(r, _mm256_set1_epi32(0x7fc0), nan);
+}
+
+/* Features 0 and 1 (8 lanes each) of the table rows in row (rows of two floats, read as doubles). */
+AVX2_TARGET INLINE void gather8(const float *table, __m256i row, __m256 *f0, __m256 *f1) {
+    __m256 lo = _mm256_castpd_ps(_mm256_i32gather_pd((const double *)table, _mm256_castsi256_si128(row), 8));
+    __m256 hi = _mm256_castpd_ps(_mm256_i32gather_pd((const double *)table, _mm256_extracti128_si256(row, 1), 8));
+    /* lo = a0 b0 a1 b1 | a2 b2 a3 b3, hi = a4 b4 a5 b5 | a6 b6 a7 b7: even and odd floats of each
+     * 128-bit half, then the 64-bit quarters back in order. */
+    __m256 even = _mm256_shuffle_ps(lo, hi, _MM_SHUFFLE(2, 0, 2, 0)), odd = _mm256_shuffle_ps(lo, hi, _MM_SHUFFLE(3, 1, 3, 1));
+    *f0 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(even), _MM_SHUFFLE(3, 1, 2, 0)));
+    *f1 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(odd), _MM_SHUFFLE(3, 1, 2, 0)));
+}
+
+/* Requests the corner rows of points p[0 .. 8) of this level. */
+AVX2_TARGET INLINE void prefetch8(const float *p, const level_t *lv, const float *table) {
+    __m256i row[8];
+    __m256 unused[3];
+    int32_t rows[8] __attribute__((aligned(32)));
+    corners8(p, lv, row, unused);
+    for (int k = 0; k < 8; k++) {
+        _mm256_store_si256((__m256i *)rows, row[k]);
+        for (int q = 0; q < 8; q++) __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
+    }
+}
+
+/* As forward_level_avx512, 8 points at a time: the points [0, n - n % 8). */
+AVX2_TARGET static int64_t forward_level_avx2(const float *points, const float *table, void *out, int64_t n, int64_t l,
+                                              int64_t num_levels, const level_t *lv, int bf16_out) {
+    const __m256 one = _mm256_set1_ps(1.0f);
+    int64_t blocks = n / 8;
+    for (int64_t b = 0; b < blocks; b++) {
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(points + 3 * (8 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        __m256i row[8];
+        __m256 f[3];
+        corners8(points + 3 * 8 * b, lv, row, f);
+        __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
+        __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
+        __m256 acc0 = _mm256_setzero_ps(), acc1 = _mm256_setzero_ps();
+        for (int k = 0; k < 8; k++) {
+            __m256 w = _mm256_mul_ps(_mm256_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]), t0, t1;
+            gather8(table, row[k], &t0, &t1);
+            acc0 = _mm256_add_ps(acc0, _mm256_mul_ps(w, t0));
+            acc1 = _mm256_add_ps(acc1, _mm256_mul_ps(w, t1));
+        }
+        int64_t first = (8 * b * num_levels + l) * 2, stride = num_levels * 2;
+        if (bf16_out) {
+            uint32_t pair[8] __attribute__((aligned(32)));
+            _mm256_store_si256((__m256i *)pair, _mm256_or_si256(bf16_bits8(acc0), _mm256_slli_epi32(bf16_bits8(acc1), 16)));
+            for (int q = 0; q < 8; q++) memcpy((uint16_t *)out + first + q * stride, &pair[q], 4);
+        } else {
+            float pair[16] __attribute__((aligned(32)));
+            __m256 lo = _mm256_unpacklo_ps(acc0, acc1), hi = _mm256_unpackhi_ps(acc0, acc1);  /* pairs 0 1 4 5, 2 3 6 7 */
+            _mm256_store_ps(pair, _mm256_permute2f128_ps(lo, hi, 0x20));
+            _mm256_store_ps(pair + 8, _mm256_permute2f128_ps(lo, hi, 0x31));
+            for (int q = 0; q < 8; q++) memcpy((float *)out + first + q * stride, &pair[2 * q], 8);
+        }
+    }
+    return 8 * blocks;
+}
+
+/* As backward_points_level_avx512, 8 points at a time: the points [0, n - n % 8). */
+AVX2_TARGET static int64_t backward_points_level_avx2(const float *points, const float *table, const void *grad_out,
+                                                      float *grad_points, int64_t n, int64_t l, int64_t num_levels,
+                                                      const level_t *lv, int bf16_grad) {
+    const __m256i out_row = _mm256_mullo_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32((int)num_levels));
+    const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), res = _mm256_set1_ps((float)lv->res);
+    const __m256 sign[2] = {_mm256_set1_ps(-1.0f), one};
+    int64_t blocks = n / 8;
+    for (int64_t b = 0; b < blocks; b++) {
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(points + 3 * (8 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        __m256i row[8];
+        __m256 f[3], g0, g1;
+        corners8(points + 3 * 8 * b, lv, row, f);
+        int64_t first = (8 * b * num_levels + l) * 2;
+        if (bf16_grad) {
+            __m256i bits = _mm256_i32gather_epi32((const int *)((const uint16_t *)grad_out + first), out_row, 4);
+            g0 = _mm256_castsi256_ps(_mm256_slli_epi32(bits, 16));
+            g1 = _mm256_castsi256_ps(_mm256_and_si256(bits, _mm256_set1_epi32((int)0xffff0000u)));
+        } else {
+            gather8((const float *)grad_out + first, out_row, &g0, &g1);
+        }
+        __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
+        __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
+        __m256 d0 = zero, d1 = zero, d2 = zero;
+        for (int k = 0; k < 8; k++) {
+            int bx = k & 1, by = (k >> 1) & 1, bz = k >> 2;
+            __m256 t0, t1;
+            gather8(table, row[k], &t0, &t1);
+            __m256 gv = _mm256_add_ps(_mm256_add_ps(zero, _mm256_mul_ps(g0, t0)), _mm256_mul_ps(g1, t1));
+            d0 = _mm256_add_ps(d0, _mm256_mul_ps(_mm256_mul_ps(_mm256_mul_ps(sign[bx], gy[by]), gz[bz]), gv));
+            d1 = _mm256_add_ps(d1, _mm256_mul_ps(_mm256_mul_ps(_mm256_mul_ps(gx[bx], sign[by]), gz[bz]), gv));
+            d2 = _mm256_add_ps(d2, _mm256_mul_ps(_mm256_mul_ps(_mm256_mul_ps(gx[bx], gy[by]), sign[bz]), gv));
+        }
+        float d[3][8] __attribute__((aligned(32)));
+        _mm256_store_ps(d[0], _mm256_mul_ps(d0, res));
+        _mm256_store_ps(d[1], _mm256_mul_ps(d1, res));
+        _mm256_store_ps(d[2], _mm256_mul_ps(d2, res));
+        for (int q = 0; q < 8; q++) {
+            const float *p = points + 3 * (8 * b + q);
+            for (int a = 0; a < 3; a++)
+                if (p[a] >= 0.0f && p[a] <= 1.0f) grad_points[3 * (8 * b + q) + a] += d[a][q];
+        }
+    }
+    return 8 * blocks;
+}
+
+/* The widest path this CPU runs. */
+static int simd_supported(void) {
+    if (__builtin_cpu_supports("avx512f")) return SIMD_AVX512;
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) return SIMD_AVX2;
+    return SIMD_SCALAR;
+}
+
+static int64_t simd_forward(int path, const float *points, const float *table, void *out, int64_t n, int64_t l,
+                            int64_t num_levels, const level_t *lv, int bf16_out) {
+    if (path == SIMD_AVX512) return forward_level_avx512(points, table, out, n, l, num_levels, lv, bf16_out);
+    return forward_level_avx2(points, table, out, n, l, num_levels, lv, bf16_out);
+}
+
+static int64_t simd_backward_points(int path, const float *points, const float *table, const void *grad_out,
+                                    float *grad_points, int64_t n, int64_t l, int64_t num_levels, const level_t *lv,
+                                    int bf16_grad) {
+    if (path == SIMD_AVX512)
+        return backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, bf16_grad);
+    return backward_points_level_avx2(points, table, grad_out, grad_points, n, l, num_levels, lv, bf16_grad);
+}
+
+#define SIMD_FORWARD_F32(path, points, table, out, n, l, num_levels, lv) \
+    simd_forward(path, points, table, out, n, l, num_levels, lv, 0)
+#define SIMD_FORWARD_F32_BF16(path, points, table, out, n, l, num_levels, lv) \
+    simd_forward(path, points, table, out, n, l, num_levels, lv, 1)
+#define SIMD_BACKWARD_POINTS_F32(path, points, table, grad_out, grad_points, n, l, num_levels, lv) \
+    simd_backward_points(path, points, table, grad_out, grad_points, n, l, num_levels, lv, 0)
+#define SIMD_BACKWARD_POINTS_F32_BF16(path, points, table, grad_out, grad_points, n, l, num_levels, lv) \
+    simd_backward_points(path, points, table, grad_out, grad_points, n, l, num_levels, lv, 1)
 #else
-static int simd_supported(void) { return 0; }
+static int simd_supported(void) { return SIMD_SCALAR; }
 #define SIMD_FORWARD_F32(...) 0
 #define SIMD_FORWARD_F32_BF16(...) 0
 #define SIMD_BACKWARD_POINTS_F32(...) 0
@@ -439,17 +619,20 @@ static int simd_supported(void) { return 0; }
 #endif
 #define NO_SIMD(...) 0
 
-/* Whether the vector kernels serve this call: asked for, run on AVX-512, two features per level, and
- * every row and output index within its 32-bit lanes. */
+/* The vector path serving this call (SIMD_SCALAR: none): the widest the CPU runs, capped at the one
+ * asked for, for two features per level with every row and output index within its 32-bit lanes. */
 static int simd_serves(int64_t F, int64_t rows, int64_t num_levels) {
-    return simd_requested && F == 2 && rows <= INT32_MAX && 16 * num_levels <= INT32_MAX && simd_supported();
+    if (F != 2 || rows > INT32_MAX || 16 * num_levels > INT32_MAX) return SIMD_SCALAR;
+    int supported = simd_supported();
+    return simd_requested < supported ? simd_requested : supported;
 }
 
-/* Turns the vector kernels off (0) or back on (1; -1 only asks); returns whether they now serve F == 2
- * calls.  The tests compare both paths. */
+/* Caps the vector path at request (SIMD_SCALAR, SIMD_AVX2 or SIMD_AVX512; -1 only asks); returns the
+ * path that now serves F == 2 calls.  The tests compare every path, the benchmark times each. */
 int hashgrid_simd(int request) {
     if (request >= 0) simd_requested = request;
-    return simd_requested && simd_supported();
+    int supported = simd_supported();
+    return simd_requested < supported ? simd_requested : supported;
 }
 
 HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_POINTS_F32)
