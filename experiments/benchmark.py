@@ -116,18 +116,35 @@ def _hashgrid_memory(implementation: str, points: int, seed: int, threads: int) 
     return first_call_memory(steps["forward_backward"])
 
 
+def _capped(path: str, fn: Callable[[], None]) -> Callable[[], None]:
+    """``fn`` run with the fused kernel capped at SIMD ``path``."""
+
+    def call() -> None:
+        hashgrid_fused.simd_path(path)
+        fn()
+
+    return call
+
+
 def bench_hashgrid(args: argparse.Namespace) -> dict:
-    """Hash-grid points/s, fused kernel vs plain PyTorch, at HASHGRID_CONFIG."""
+    """Hash-grid points/s at HASHGRID_CONFIG: the fused kernel on every SIMD path this CPU runs
+    (``fused-avx512``, ``fused-avx2``, ``fused-scalar``), and plain PyTorch, interleaved in one run."""
     n = args.hashgrid_points
     implementations = ["plain"]
     result: dict = {"config": HASHGRID_CONFIG, "points": n}
+    steps: dict[str, Callable[[], None]] = {}
     if hashgrid_fused.load_kernel() is None:
         result["fused"] = {"unavailable": hashgrid_fused.kernel_error()}
     else:
-        implementations.insert(0, "fused")
-    steps = {f"{impl}/{step}": fn for impl in implementations
-             for step, fn in _hashgrid_steps(*_hashgrid_inputs(impl, n, args.seed)).items()}
-    seconds = interleaved_medians(steps, args.repeats, args.warmup)
+        fused_steps = _hashgrid_steps(*_hashgrid_inputs("fused", n, args.seed))
+        for path in reversed(hashgrid_fused.simd_paths()):
+            implementations.append(f"fused-{path}")
+            steps.update({f"fused-{path}/{step}": _capped(path, fn) for step, fn in fused_steps.items()})
+    steps.update({f"plain/{step}": fn for step, fn in _hashgrid_steps(*_hashgrid_inputs("plain", n, args.seed)).items()})
+    try:
+        seconds = interleaved_medians(steps, args.repeats, args.warmup)
+    finally:
+        hashgrid_fused.simd_path("avx512")
     for impl in implementations:
         entry = {}
         for key, value in seconds.items():
@@ -136,28 +153,39 @@ def bench_hashgrid(args: argparse.Namespace) -> dict:
                 entry[f"{step}_s"] = round(value["wall_s"], 4)
                 entry[f"{step}_cpu_s"] = round(value["cpu_s"], 4)
                 entry[f"{step}_points_per_s"] = round(n / value["wall_s"])
-        entry["forward_backward_memory"] = in_fresh_process(_hashgrid_memory, impl, n, args.seed, args.threads)
+        if impl == "plain" or impl == implementations[1]:  # the kernel's memory does not depend on the path
+            entry["forward_backward_memory"] = in_fresh_process(_hashgrid_memory, impl.split("-")[0], n, args.seed,
+                                                                args.threads)
+        entry["speedup_over_nerfstudio"] = round(NERFSTUDIO_FORWARD_BACKWARD_S / entry["forward_backward_s"], 2)
         result[impl] = entry
-    if "fused" in implementations:
-        result["speedup_fused_over_plain"] = {
-            step: round(seconds[f"plain/{step}"]["wall_s"] / seconds[f"fused/{step}"]["wall_s"], 2)
-            for step in ("forward", "forward_backward", "forward_backward_point_grad")}
-        target = NERFSTUDIO_FORWARD_BACKWARD_S / 5
-        result["target"] = {"nerfstudio_forward_backward_s": NERFSTUDIO_FORWARD_BACKWARD_S,
-                            "forward_backward_s_max": round(target, 3),
-                            "met": result["fused"]["forward_backward_s"] <= target}
+    target = NERFSTUDIO_FORWARD_BACKWARD_S / 5
+    result["target"] = {"nerfstudio_forward_backward_s": NERFSTUDIO_FORWARD_BACKWARD_S,
+                        "forward_backward_s_max": round(target, 3),
+                        "met": {impl: result[impl]["forward_backward_s"] <= target for impl in implementations}}
     return result
 
 
-MAPPER_VARIANTS = {
-    "fused": dict(hashgrid_implementation="fused"),
-    "fused_float32_mlp": dict(hashgrid_implementation="fused", mlp_precision="float32"),
-    # Pose refinement adds the hash grid's point gradient (about one more forward) and the poses' Adam.
-    "fused_refine_poses": dict(hashgrid_implementation="fused", refine_poses=True),
-    "plain": dict(hashgrid_implementation="plain"),
+MAPPER_PATHS = {
+    "avx512+bf16": dict(simd="avx512", mlp_precision="bfloat16"),
+    "avx512+bf16+refine_poses": dict(simd="avx512", mlp_precision="bfloat16", refine_poses=True),
+    "avx2+fp32": dict(simd="avx2", mlp_precision="float32"),
+    "avx2+fp32+refine_poses": dict(simd="avx2", mlp_precision="float32", refine_poses=True),
+    "scalar+fp32": dict(simd="scalar", mlp_precision="float32"),
 }
-"""Mapper configurations timed side by side (stratified samples, HASHGRID_CONFIG; bfloat16 MLPs
-unless named otherwise)."""
+"""Mapper configurations timed on each CPU path (fused hash grid, stratified samples, HASHGRID_CONFIG).
+Pose refinement adds the hash grid's point gradient (about one more forward) and the poses' Adam."""
+
+CPU_CAPS = {
+    "avx512": {},
+    "avx2": {"ONEDNN_MAX_CPU_ISA": "AVX2", "DNNL_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"},
+    "scalar": {"ONEDNN_MAX_CPU_ISA": "AVX2", "DNNL_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"},
+}
+"""Environment that makes oneDNN and ATen behave as on a CPU without AVX-512, for each path: set
+before torch is imported, in a fresh process (the ``scalar`` path is the hash kernel's fallback on
+such a CPU, not a CPU without AVX2)."""
+
+MAPPER_TARGETS = {"avx2+fp32": 7.0, "avx512+bf16": 6.2}
+"""Steps/s a path must reach (avx512: today's figure before the AVX2 work, 6.2-7.4)."""
 
 
 def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, seed: int = 0):
@@ -183,42 +211,58 @@ def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, see
     )
 
 
-def _mapper(variant: str, args: argparse.Namespace):
+def _mapper_on_path(name: str, args: argparse.Namespace) -> dict:
+    """In a fresh process whose oneDNN/ATen are capped (:data:`CPU_CAPS`): the mapper of path ``name``
+    timed for ``--repeats`` steps after ``--warmup`` (median), and the peak RSS of those steps."""
     from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig
 
-    config = NeRFMapperConfig(**HASHGRID_CONFIG, **MAPPER_VARIANTS[variant], rays_per_batch=args.mapper_rays,
-                              samples_per_ray=args.mapper_samples)
+    torch.set_num_threads(args.threads)
+    options = dict(MAPPER_PATHS[name])
+    simd = options.pop("simd")
+    assert hashgrid_fused.simd_path(simd) == simd
+    config = NeRFMapperConfig(**HASHGRID_CONFIG, **options, hashgrid_implementation="fused",
+                              rays_per_batch=args.mapper_rays, samples_per_ray=args.mapper_samples)
     mapper = NeRFMapper(config, seed=args.seed, bounds=[[-3.0, -3.0, -3.0], [3.0, 3.0, 3.0]])
     mapper.add_packet(_mapper_packet(seed=args.seed))
-    return mapper
+    start = time.perf_counter()
+    mapper.step()
+    first_step_s = time.perf_counter() - start
+    seconds = interleaved_medians({name: mapper.step}, args.repeats, args.warmup)[name]
+    return {"step_s": round(seconds["wall_s"], 4), "step_cpu_s": round(seconds["cpu_s"], 4),
+            "steps_per_s": round(1 / seconds["wall_s"], 2), "first_step_s": round(first_step_s, 2),
+            "peak_rss_mb": round(peak_rss_mb(), 1), "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "hashgrid_simd": hashgrid_fused.simd_path(), "mlp_precision": mapper.mlp_precision}
 
 
-def _mapper_memory(variant: str, args: argparse.Namespace) -> dict[str, float] | None:
-    torch.set_num_threads(args.threads)
-    mapper = _mapper(variant, args)
-    mapper.step()  # the first step allocates the optimiser state
-    return first_call_memory(lambda: [mapper.step() for _ in range(3)])
+def in_fresh_process_with(env: dict[str, str], fn: Callable, *args):
+    """:func:`in_fresh_process` with ``env`` added to the child's environment."""
+    saved = {key: os.environ.get(key) for key in env}
+    os.environ.update(env)
+    try:
+        return in_fresh_process(fn, *args)
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def bench_mapper(args: argparse.Namespace) -> dict:
-    """Full NeRF mapper iterations/s (sampling, field, rendering, loss, backward, Adam) at
-    ``--mapper-rays`` x ``--mapper-samples``: fused hash grid vs plain, bfloat16 vs float32 MLPs."""
-    variants = [v for v in MAPPER_VARIANTS if hashgrid_fused.load_kernel() is not None or v.startswith("plain")]
-    mappers, first_step_s = {}, {}
-    for variant in variants:
-        mappers[variant] = _mapper(variant, args)
-        start = time.perf_counter()
-        mappers[variant].step()
-        first_step_s[variant] = round(time.perf_counter() - start, 2)
-    seconds = interleaved_medians({v: m.step for v, m in mappers.items()}, args.repeats, args.warmup)
+    """Full NeRF mapper steps/s (sampling, field, rendering, loss, backward, Adam) at ``--mapper-rays``
+    x ``--mapper-samples`` on every CPU path this machine can run, each in its own process with the
+    lower paths forced (:data:`MAPPER_PATHS`, :data:`CPU_CAPS`)."""
     result: dict = {"hashgrid": HASHGRID_CONFIG, "rays": args.mapper_rays, "samples_per_ray": args.mapper_samples}
-    for variant in variants:
-        wall, cpu = seconds[variant]["wall_s"], seconds[variant]["cpu_s"]
-        result[variant] = {"step_s": round(wall, 4), "step_cpu_s": round(cpu, 4), "iterations_per_s": round(1 / wall, 2),
-                           "first_step_s": first_step_s[variant],
-                           "memory": in_fresh_process(_mapper_memory, variant, args)}
-    if "fused" in result:
-        result["target"] = {"iterations_per_s_min": 6, "met": result["fused"]["iterations_per_s"] >= 6}
+    if hashgrid_fused.load_kernel() is None:
+        return {**result, "unavailable": hashgrid_fused.kernel_error()}
+    runnable = hashgrid_fused.simd_paths()
+    for name, options in MAPPER_PATHS.items():
+        if options["simd"] not in runnable:
+            result[name] = {"skipped": f"this CPU cannot run the {options['simd']} hash kernel"}
+            continue
+        result[name] = in_fresh_process_with(CPU_CAPS[options["simd"]], _mapper_on_path, name, args)
+    result["targets"] = {name: {"steps_per_s_min": low, "met": result[name].get("steps_per_s", 0) >= low}
+                         for name, low in MAPPER_TARGETS.items() if "steps_per_s" in result.get(name, {})}
     return result
 
 

@@ -28,7 +28,7 @@ density_layers: 1
 color_layers: 2
 geo_feature_dim: 15
 sh_degree: 4
-mlp_precision: bfloat16     # bfloat16 | float32: the dtype the MLPs compute in (parameters stay float32)
+mlp_precision: auto         # auto (bfloat16 on native bf16 units, else float32) | bfloat16 | float32
 near: 0.05
 bounds_padding: 0.05
 occupancy_resolution: 64

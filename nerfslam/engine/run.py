@@ -25,6 +25,7 @@ import torch
 from omegaconf import OmegaConf
 
 import nerfslam
+from nerfslam import hardware
 from nerfslam.atomic import atomic_write
 from nerfslam.config.registry import build
 from nerfslam.config.sweep import RunSpec, config_dict
@@ -138,6 +139,7 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             "timing": {"tracking_s": state.tracking_s, "mapping_s": state.mapping_s,
                        "wall_s": time.perf_counter() - wall_start},
             "peak_rss_mb": peak_rss_mb(), "device": str(device), "versions": versions(),
+            "hardware": hardware.describe(device, getattr(mapper, "mlp_precision", None)),
         }
         atomic_write(run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
         log.info("results written to %s", final_dir / "results.json")

@@ -2,8 +2,9 @@
 (density by truncated exponential, plus geometric features) and a colour MLP that also reads the view
 direction through spherical harmonics, as in Instant-NGP (64-wide MLPs).
 
-The MLPs compute in bfloat16 by default (:class:`~nerfslam.mapping.nerf.mlp.ReluMLP`): on the 2-core
-development CPU that halved their time against float32.  torch.compile saved a further ~15 % of a
+The MLPs compute in bfloat16 where the hardware has native bf16 units (the mapper's
+``mlp_precision: auto``, :mod:`nerfslam.hardware`; :class:`~nerfslam.mapping.nerf.mlp.ReluMLP`): on the
+2-core AVX-512/AMX development CPU that halved their time against float32; elsewhere float32.  torch.compile saved a further ~15 % of a
 mapper step's CPU time there, but a cold compile took 20-100 s, more than a 120 s mapping budget can
 repay, so the MLPs run eagerly.
 """
@@ -77,7 +78,7 @@ class RadianceField(nn.Module):
         color_layers: int = 2,
         geo_feature_dim: int = 15,
         sh_degree: int = 4,
-        mlp_precision: str = "bfloat16",
+        mlp_precision: str = "float32",
     ) -> None:
         super().__init__()
         if mlp_precision not in MLP_PRECISIONS:

@@ -18,6 +18,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from nerfslam import hardware
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
@@ -108,8 +109,10 @@ class NeRFMapperConfig(ComponentConfig):
     """Geometric features passed from the density to the colour MLP."""
     sh_degree: int = 4
     """Spherical-harmonics degree of the view-direction encoding (degree**2 coefficients)."""
-    mlp_precision: Literal["bfloat16", "float32"] = "bfloat16"
-    """The dtype the MLPs compute in: ``bfloat16`` (parameters stay float32) or ``float32``."""
+    mlp_precision: Literal["auto", "bfloat16", "float32"] = "auto"
+    """The dtype the MLPs compute in: ``bfloat16`` (parameters stay float32), ``float32``, or ``auto``:
+    bfloat16 only where the device has native bf16 units, float32 elsewhere (see
+    :mod:`nerfslam.hardware`; emulated bf16 is ~12x slower)."""
     min_sample_weight: float = 1e-4
     """Samples whose rendering weight is below this skip the colour MLP (their colour counts as 0,
     changing a pixel by at most samples x this); 0 evaluates every sample's colour."""
@@ -199,6 +202,8 @@ class NeRFMapper:
     def __init__(self, config: NeRFMapperConfig, seed: int = 0, device: torch.device | str | None = None, bounds=None, **_):
         self.config = config
         self.device = torch.device(device or "cpu")
+        self.mlp_precision = hardware.mlp_precision(config.mlp_precision, self.device)
+        """The precision the MLPs compute in: ``config.mlp_precision`` with ``auto`` resolved."""
         if self.device.type == "cpu":
             keep_freed_memory()  # each step would otherwise fault its ~100 MB of activations in anew
         self.seed = int(seed)
@@ -223,7 +228,7 @@ class NeRFMapper:
             self.field = RadianceField(
                 bounds_t, c.num_levels, c.features_per_level, c.log2_table_size, c.base_resolution,
                 c.max_resolution, c.hashgrid_implementation, c.hidden_dim, c.density_layers, c.color_layers,
-                c.geo_feature_dim, c.sh_degree, c.mlp_precision,
+                c.geo_feature_dim, c.sh_degree, self.mlp_precision,
             ).to(self.device)
         mlp = self.field.mlp_parameters()
         mlp_ids = {id(p) for p in mlp}
