@@ -24,6 +24,7 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.mapping.base import Render
 from nerfslam.mapping.nerf.field import RadianceField
+from nerfslam.mapping.nerf.mlp import row_bucket
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
 from nerfslam.mapping.nerf.occupancy import OccupancyGrid, PackedSamples, terminate_early
@@ -421,8 +422,14 @@ class NeRFMapper:
         ``weights (N,)``, on ``rays (N,)`` with ``directions (R, 3)``; those weighing less than
         ``min_sample_weight`` get 0 without running the colour MLP."""
         view = torch.nn.functional.normalize(directions, dim=-1)
-        active = torch.nonzero(weights.detach() >= self.config.min_sample_weight)[:, 0]
-        colours = self.field.colour(take_rows(geo, active), view, rays[active])
+        keep = weights.detach() >= self.config.min_sample_weight
+        active = torch.nonzero(keep)[:, 0]
+        # The MLP runs on a bucketed row count, padded with inactive rows whose colours are dropped:
+        # every new row count costs oneDNN a cached primitive, and hundreds of them grew the
+        # process by gigabytes over a run (see nerfslam.mapping.nerf.mlp.row_bucket).
+        padding = min(row_bucket(active.numel()), geo.shape[0]) - active.numel()
+        rows = torch.cat([active, torch.nonzero(~keep)[:padding, 0]]) if padding > 0 else active
+        colours = self.field.colour(take_rows(geo, rows), view, rays[rows])[: active.numel()]
         return colours.new_zeros(geo.shape[0], 3).index_copy(0, active, colours)
 
     def _sample_density(self, samples: PackedSamples, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:

@@ -20,6 +20,23 @@ import torch
 from torch import nn
 
 
+ROW_BUCKETS_PER_OCTAVE = 16
+"""Row counts :func:`row_bucket` rounds to per doubling: at most 1/16 of extra rows."""
+
+
+def row_bucket(rows: int) -> int:
+    """``rows`` rounded up to one of :data:`ROW_BUCKETS_PER_OCTAVE` sizes per octave (multiples of 256
+    below 8192).
+
+    oneDNN builds and caches a primitive, with its own scratch memory, for every input shape it
+    meets, up to 1024 of them: an MLP fed a different number of rows at every step (the samples a
+    mapper colours) grew a 120 s mapping run by ~1.5 GB that way (2.4 GB against 1.9 GB plateaued
+    after 5 evaluation cycles, fp32 on 2 cores).  Bucketed counts keep the shapes to ~16 per octave.
+    """
+    granularity = max(256, (1 << max(rows.bit_length() - 1, 0)) // ROW_BUCKETS_PER_OCTAVE)
+    return -(-rows // granularity) * granularity
+
+
 @functools.cache
 def _onednn_serves_cpu(dtype: torch.dtype) -> bool:
     """Whether oneDNN's fused linear runs ``dtype`` on this CPU (asked once per dtype, not per layer)."""

@@ -175,3 +175,36 @@ def test_a_non_finite_loss_skips_the_update_instead_of_poisoning_the_field(room,
     stats = mapper.step()
     assert stats["skipped_steps"] == 1.0 and mapper.iteration == 0
     assert all(torch.equal(a, b) for a, b in zip(before, mapper.field.parameters()))
+
+
+def test_bucketed_colour_rows_change_neither_the_loss_nor_the_gradients(room, monkeypatch):
+    """The colour MLP runs on a padded row count (oneDNN caches a primitive per shape); the padded
+    rows' colours are dropped, so a step must equal the unpadded one."""
+    import nerfslam.mapping.nerf.mapper as mapper_module
+
+    def one_step(bucket):
+        monkeypatch.setattr(mapper_module, "row_bucket", bucket)
+        mapper = _mapper(room, mlp_precision="float32", depth_loss="raw", min_sample_weight=0.02)
+        mapper.add_packet(room_packet(room, range(0, 8, 2)))
+        for _ in range(3):
+            mapper.step()  # trained a little, so that some samples weigh less than min_sample_weight
+        mapper.optimizer.step = lambda: None  # keep the gradients of the next step, not its update
+        stats = mapper.step()
+        return stats["loss"], [p.grad.clone() for p in mapper.field.parameters()]
+
+    padded_rows = []
+    loss, grads = one_step(lambda n: padded_rows.append(n) or n + 97)
+    exact_loss, exact_grads = one_step(lambda n: n)
+    assert any(n + 97 <= 32 * 512 for n in padded_rows)  # some steps really ran padded rows
+    assert loss == pytest.approx(exact_loss, rel=1e-6)
+    for grad, exact in zip(grads, exact_grads):
+        torch.testing.assert_close(grad, exact, rtol=1e-5, atol=1e-7)
+
+
+def test_row_bucket_rounds_up_to_a_few_sizes_per_octave():
+    from nerfslam.mapping.nerf.mlp import ROW_BUCKETS_PER_OCTAVE, row_bucket
+
+    sizes = [row_bucket(n) for n in range(1, 200_000, 7)]
+    assert all(n <= b <= max(n + 256, n * (1 + 1 / ROW_BUCKETS_PER_OCTAVE))
+               for n, b in zip(range(1, 200_000, 7), sizes))
+    assert len(set(sizes)) < 16 * 10 + 16  # ~16 per octave over ~10 octaves, not one per count
