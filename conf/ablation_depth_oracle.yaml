@@ -13,7 +13,7 @@ tracker: {name: oracle, poses: gt, depth: noisy}
 mapper: {name: nerf, depth_guided: false, refine_poses: false}
 trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 20, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
-log: {tensorboard: false}
+log: {tensorboard: false, save_keyframes: true, snapshot_times_s: [120]}   # Fig. 6
 sweep:
   variants:
     no depth: {mapper.depth_loss: none}

@@ -9,7 +9,7 @@ tracker: {name: oracle, poses: gt, depth: noisy}
 mapper: {name: tsdf, voxels: 256}
 trainer: {max_steps: 1000, max_time_s: 0, frames_per_step: 0, eval_every_s: 0, eval_every_steps: 0}
 eval: {held_out_stride: 10, max_views: 10}
-log: {tensorboard: false}
+log: {tensorboard: false, save_keyframes: true}   # what Fig. 1 needs
 sweep:
   variants:
     TSDF-Fusion: {mapper.name: tsdf, mapper.voxels: 256}

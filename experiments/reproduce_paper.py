@@ -39,7 +39,9 @@ class PaperExperiment:
     makes: str
     """What of the paper it reproduces (printed)."""
     overrides: tuple[str, ...] = ()
-    """Dotted overrides for the figures, formatted with the mode's :data:`SNAPSHOT_TIMES`."""
+    """Dotted overrides for the figures, formatted with the mode's :data:`SNAPSHOT_TIMES`: applied under
+    ``--quick`` only, since the config file itself holds the full mode's (so that
+    ``nerfslam-exp CONFIG --out results/NAME`` computes the committed runs' hashes and skips them)."""
     quick: tuple[str, ...] = ()
     """Extra overrides of ``--quick`` for this experiment (after :data:`QUICK_OVERRIDES`)."""
 
@@ -141,8 +143,7 @@ FIGURES = (
 
 def overrides_for(spec: PaperExperiment, quick: bool, extra: list[str]) -> list[str]:
     """The dotted overrides of ``spec`` in this mode, then the command line's ``--set`` ones."""
-    times = SNAPSHOT_TIMES["quick" if quick else "full"]
-    chosen = [o.format(**times) for o in spec.overrides]
+    chosen = [o.format(**SNAPSHOT_TIMES["quick"]) for o in spec.overrides] if quick else []
     if quick:
         chosen += [*QUICK_OVERRIDES, *spec.quick]
     return chosen + list(extra)

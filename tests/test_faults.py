@@ -152,7 +152,8 @@ def test_sweep_killed_with_sigkill_resumes_and_a_killed_rerun_loses_nothing(expe
     time.sleep(0.5)
     assert finished(out) == done
     assert "**no depth**" in (out / "table.md").read_text()
-    assert not list(out.rglob(".*.tmp*"))
+    # half-written files only inside the killed attempt's staging folder, which the next one removes
+    assert all(".partial" in str(p.relative_to(out)) for p in out.rglob(".*.tmp*"))
 
 
 def test_ctrl_c_ends_the_sweep_cleanly_and_a_rerun_resumes(experiment, tmp_path):
@@ -308,3 +309,45 @@ def test_convergence_plot_of_a_single_evaluation_has_markers_and_an_axis_from_ze
         assert line.get_marker() == "o"
         left, right = ax.get_xlim()
         assert left == 0 and right > 200
+
+
+# --- evaluation failures are recorded, not fatal ---------------------------------------------------
+
+def test_mirrored_trajectory_is_reported_and_the_run_still_finishes(experiment, tmp_path):
+    exp = load_experiment(experiment, ["tracker.mirror=true"])
+    [outcome] = run_experiment(exp, tmp_path / "out", ["no depth"], jobs=0, echo=quiet)
+    assert outcome.ok, outcome.message
+    results = json.loads((tmp_path / "out" / "runs" / "no-depth" / "results.json").read_text())
+    assert results["status"] == "ok" and "mirrored" in results["metrics"]["alignment_error"]
+    assert "mirrored" in results["metrics"]["tracker_alignment_error"]
+    assert results["metrics"]["held_out"]["psnr"] > 0  # held-out views were still rendered and scored
+
+
+def test_failed_scheduled_evaluation_is_a_row_of_metrics_csv_and_the_run_goes_on(experiment, tmp_path):
+    import csv
+
+    exp = load_experiment(experiment, ["mapper.render_fails_at_step=5"])
+    [outcome] = run_experiment(exp, tmp_path / "out", ["raw depth"], jobs=0, echo=quiet)
+    assert outcome.ok, outcome.message
+    rows = list(csv.DictReader((tmp_path / "out" / "runs" / "raw-depth" / "metrics.csv").open()))
+    assert [r["Iter"] for r in rows] == ["5", "10", "10"]
+    assert "scheduled evaluation at step 5" in rows[0]["EvalError"] and "broken on purpose" in rows[0]["EvalError"]
+    assert rows[0]["PSNR"] == "" and rows[1]["EvalError"] == "" and float(rows[1]["PSNR"]) > 0
+
+
+def test_failed_final_evaluation_writes_a_partial_results_json_and_keeps_the_finished_run(experiment, tmp_path):
+    out = tmp_path / "out"
+    run_experiment(load_experiment(experiment), out, ["weighted depth"], jobs=0, echo=quiet)
+    before = finished(out)
+    broken = load_experiment(experiment, ["mapper.render_fails_at_step=10"])  # the last step: the final eval
+    [outcome] = run_experiment(broken, out, ["weighted depth"], jobs=0, echo=quiet)
+    assert not outcome.ok and "final evaluation at step 10" in outcome.message
+    assert finished(out) == before  # the earlier finished run stays
+    attempt = out / "runs" / "weighted-depth" / run_folder.FAILED_ATTEMPT
+    partial = json.loads((attempt / "results.json").read_text())
+    assert partial["status"] == "partial" and "broken on purpose" in partial["error"]
+    assert partial["metrics"]["tracker_ate_rmse_cm"] == pytest.approx(0.0, abs=1e-4)  # the rest was written
+    # with no earlier run, the partial run is listed as failed in the table
+    fresh = tmp_path / "fresh"
+    run_experiment(broken, fresh, ["weighted depth"], jobs=0, echo=quiet)
+    assert "## Failed runs" in (fresh / "table.md").read_text()

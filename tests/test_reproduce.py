@@ -52,8 +52,7 @@ def test_quick_reproduction_writes_tables_and_figures_and_resumes(reproduce, tmp
 def test_overrides_per_mode(reproduce):
     ablation = next(e for e in reproduce.EXPERIMENTS if e.name == "ablation_depth")
     full = reproduce.overrides_for(ablation, quick=False, extra=["seed=3"])
-    assert "log.snapshot_times_s=[120]" in full and full[-1] == "seed=3"
-    assert not any(o.startswith("dataset.") for o in full)
+    assert full == ["seed=3"]  # the full mode's figure settings are in the config file itself
     quick = reproduce.overrides_for(ablation, quick=True, extra=[])
     assert "log.snapshot_times_s=[6]" in quick and "trainer.max_time_s=6" in quick and "dataset.frames=32" in quick
 
@@ -65,3 +64,17 @@ def test_missing_config_and_unknown_name(reproduce, tmp_path, capsys, monkeypatc
     assert "skipped: " in capsys.readouterr().out and not (tmp_path / "not_written_yet").exists()
     assert reproduce.main(["--only", "table_synthetic_typo", "--out", str(tmp_path)]) == 2
     assert "unknown experiment" in capsys.readouterr().err
+
+
+def test_config_files_hold_what_the_full_reproduction_adds_so_hashes_match(reproduce):
+    """`nerfslam-exp conf/X.yaml --out results/X` must compute the committed runs' hashes: the full
+    reproduction's figure settings live in the config files, not in overrides of the script."""
+    from nerfslam.config import load_experiment
+
+    for spec in reproduce.EXPERIMENTS:
+        config = reproduce.REPO / spec.config
+        assert reproduce.overrides_for(spec, quick=False, extra=[]) == []
+        plain = load_experiment(config)
+        # what the figures need, at the full mode's snapshot times, is already in the file
+        figures = load_experiment(config, [o.format(**reproduce.SNAPSHOT_TIMES["full"]) for o in spec.overrides])
+        assert [r.config_hash for r in plain.runs] == [r.config_hash for r in figures.runs], spec.name

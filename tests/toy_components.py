@@ -81,6 +81,9 @@ class ToySequence:
 class ToyTrackerConfig(ComponentConfig):
     every: int = 3
     """A keyframe every this many frames."""
+    mirror: bool = False
+    """Report the camera centres mirrored through the origin (orientations kept), as a monocular
+    start that chose the wrong decomposition would: no Sim(3) aligns them with the orientations."""
 
 
 @register("tracker", "toy", ToyTrackerConfig)
@@ -110,7 +113,10 @@ class ToyTracker:
         return None
 
     def trajectory(self):
-        return torch.tensor(self.ids), torch.from_numpy(self.gt.poses[self.ids]).float()
+        poses = torch.from_numpy(self.gt.poses[self.ids]).float()
+        if self.config.mirror:
+            poses[:, :3, 3] *= -1
+        return torch.tensor(self.ids), poses
 
 
 @dataclasses.dataclass
@@ -119,6 +125,8 @@ class ToyMapperConfig(ComponentConfig):
     """Fraction of the way the render moves toward the keyframes' mean image per step."""
     crash_step: int = -1
     """Kill the whole process with os._exit at this step (-1: never), to test crash isolation."""
+    render_fails_at_step: int = -1
+    """Renders raise while the mapper has taken this many steps (-1: never), to test evaluation failures."""
 
 
 @register("mapper", "toy", ToyMapperConfig)
@@ -144,6 +152,8 @@ class ToyMapper:
         return {"loss": float((target - self.estimate).abs().mean())}
 
     def render(self, c2w: torch.Tensor, intrinsics: Intrinsics) -> Render:
+        if self.steps == self.config.render_fails_at_step:
+            raise RuntimeError(f"toy mapper: render broken on purpose at step {self.steps}")
         depth = torch.full((intrinsics.height, intrinsics.width), WALL_Z)
         rgb = self.estimate
         if rgb.shape[:2] != (intrinsics.height, intrinsics.width):

@@ -17,7 +17,8 @@ edge_jump: 0.1                # relative depth jump between neighbours counted a
 noise_correlation_px: 2.0     # spatial correlation of the inlier noise
 outlier_fraction: 0.05
 outlier_max_ratio: 2.0        # outlier depth = z * r or z / r, r in [1.25, this]
-outlier_flagged_fraction: 0.7 # outliers whose variance includes their error; the rest look ordinary
+outlier_flagged_fraction: 0.7 # variance exact_error: outliers whose variance includes their error
+variance: model               # model (the noise model's variance, blind to the draw) | exact_error (an upper bound)
 flow_threshold_px: 2.5        # new keyframe when the mean flow from the last one exceeds this (px at 1/flow_downsample)
 flow_downsample: 4.0          # flow measured on a 1/4-resolution grid, as the dense BA tracker does
 window: 8                     # keyframes per packet

@@ -32,6 +32,9 @@ class RunState:
     tracking_done: bool = False
     last_stats: dict[str, float] = dataclasses.field(default_factory=dict)
     last_metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The last evaluation that succeeded."""
+    final_evaluation_error: str | None = None
+    """Traceback of a final evaluation that failed (the run then ends partial)."""
 
 
 class Callback:

@@ -19,7 +19,7 @@ log = logging.getLogger(__name__)
 
 CSV_COLUMNS = (
     "Iter", "Dt", "PSNR", "L1", "SSIM", "HeldOut_PSNR", "HeldOut_L1", "HeldOut_SSIM",
-    "ATE_cm", "Keyframes", "Frames", "Loss",
+    "ATE_cm", "Keyframes", "Frames", "Loss", "EvalError",
 )
 """``Iter,Dt,PSNR,L1`` first (the names of NeRF-SLAM's convergence CSVs; train-view PSNR [dB] and
 Depth L1 [cm], Dt the mapping seconds excluding evaluation), then the rest."""
@@ -44,6 +44,7 @@ def csv_row(state: RunState, metrics: dict[str, Any]) -> dict[str, Any]:
         "Keyframes": state.keyframes,
         "Frames": state.frames_tracked,
         "Loss": state.last_stats.get("loss", ""),
+        "EvalError": metrics.get("evaluation_error", ""),
     }
 
 

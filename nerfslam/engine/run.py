@@ -127,13 +127,16 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         # The tracker's own trajectory and depths, before any refinement by the mapper.
         tracker_sim3, tracker_alignment = evaluator.alignment(*tracker.trajectory())
         metrics["tracker_ate_rmse_cm"] = tracker_alignment["ate_rmse_cm"]
+        if "alignment_error" in tracker_alignment:
+            metrics["tracker_alignment_error"] = tracker_alignment["alignment_error"]
         metrics.update(tracker_depth_metrics(depth_collector.depths, sequence.ground_truth, tracker_sim3.scale))
         if cfg.log.save_mapper:
             mapper.save(run_dir)
         _write_trajectory(run_dir / "trajectory.txt", sequence, *mapper.keyframe_poses())
         results = {
             "run_id": spec.run_id, "variant": spec.label, "sweep_index": spec.sweep_index, "grid": spec.grid,
-            "scene": sequence.name, "experiment": cfg.name, "config_hash": spec.config_hash, "status": "ok",
+            "scene": sequence.name, "experiment": cfg.name, "config_hash": spec.config_hash,
+            "status": "ok" if state.final_evaluation_error is None else "partial",
             "metrics": metrics,
             "steps": state.step, "keyframes": state.keyframes, "frames": state.frames_tracked,
             "timing": {"tracking_s": state.tracking_s, "mapping_s": state.mapping_s,
@@ -141,7 +144,15 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             "peak_rss_mb": peak_rss_mb(), "device": str(device), "versions": versions(),
             "hardware": hardware.describe(device, getattr(mapper, "mlp_precision", None)),
         }
+        if state.final_evaluation_error is not None:
+            results["error"] = metrics["evaluation_error"]
         atomic_write(run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
+        if state.final_evaluation_error is not None:
+            # Everything else is written; a partial run still counts as failed (and does not
+            # replace a finished one).
+            # (the evaluation's own traceback first: error.txt's last line is the summary).
+            raise RuntimeError(f"the final evaluation failed:\n{state.final_evaluation_error}\n"
+                               f"{metrics['evaluation_error']}; results.json written with status partial")
         log.info("results written to %s", final_dir / "results.json")
     except KeyboardInterrupt:
         log.warning("run %s interrupted", spec.run_id)

@@ -4,11 +4,18 @@ Tracking and mapping interleave as in the real-time system (``frames_per_step`` 
 mapper step), or the whole sequence is tracked first (``frames_per_step: 0``).  The run never stops
 before the last frame is tracked; after that it stops at the first budget spent (``max_steps`` or
 ``max_time_s`` of mapping time).  Evaluation time is excluded from the mapping time.
+
+A scheduled evaluation that fails (a render, an alignment) is logged and recorded
+(``evaluation_error`` in its metrics, a column of metrics.csv); the run goes on.  A failed final
+evaluation ends the run with its metrics holding ``evaluation_error`` and the traceback in
+``RunState.final_evaluation_error``, so that the run can still write what it has.
 """
 
 from __future__ import annotations
 
+import logging
 import time
+import traceback
 from typing import TYPE_CHECKING, Any, Iterator
 
 from nerfslam.config.schema import TrainerConfig
@@ -21,6 +28,8 @@ from nerfslam.tracking.packet import KeyframePacket
 
 if TYPE_CHECKING:
     from nerfslam.data.sequence import Sequence
+
+log = logging.getLogger(__name__)
 
 
 class Trainer:
@@ -102,7 +111,14 @@ class Trainer:
         self._call("on_keyframe", state, packet)
 
     def _evaluate(self, state: RunState, mapper: Mapper, evaluator: Evaluator, final: bool) -> dict:
-        metrics = evaluator.evaluate(mapper, final=final)
-        state.last_metrics = metrics
+        try:
+            metrics = evaluator.evaluate(mapper, final=final)
+            state.last_metrics = metrics
+        except Exception as error:  # recorded, not fatal: see the module docstring
+            which = "final" if final else "scheduled"
+            metrics = {"evaluation_error": f"{which} evaluation at step {state.step}: {type(error).__name__}: {error}"}
+            log.warning("%s", metrics["evaluation_error"])
+            if final:
+                state.final_evaluation_error = traceback.format_exc()
         self._call("on_evaluate", state, metrics)
         return metrics

@@ -111,22 +111,21 @@ def ssim(
     return float(ssim_map.mean())
 
 
-def depth_l1_cm(
-    pred: torch.Tensor, target: torch.Tensor, return_coverage: bool = False
-) -> float | tuple[float, float]:
-    """Mean absolute depth error in centimetres over the pixels with valid ground truth.
+def depth_errors(pred: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """Depth L1 two ways, so that neither hides the other (DESIGN.md section 6).
 
-    A target pixel is valid when finite and > 0. A valid-target pixel where the prediction is invalid
-    (NaN, inf or <= 0: nothing rendered) counts with the error of predicting 0, i.e. the target depth
-    itself, so holes in a reconstruction are penalised instead of silently dropped.
+    A target pixel is valid when finite and > 0; a prediction is a hole where it is NaN, inf or <= 0
+    (nothing rendered).
 
     Args:
         pred: ``(H, W)`` predicted z-depth in metres.
         target: ``(H, W)`` ground-truth z-depth in metres.
-        return_coverage: also return the fraction of valid-target pixels with a valid prediction.
 
     Returns:
-        ``l1_cm``, or ``(l1_cm, coverage)`` when ``return_coverage``.
+        ``depth_l1_cm``: mean absolute error over the valid-target pixels, a hole charged the error
+        of predicting 0 (its target depth), so holes are penalised instead of dropped;
+        ``depth_l1_covered_cm``: the mean over the valid-target pixels the prediction covers (None
+        when it covers none); ``depth_coverage``: the fraction of valid-target pixels covered.
 
     Raises:
         ValueError: shapes differ or the target has no valid pixel.
@@ -137,12 +136,26 @@ def depth_l1_cm(
     valid_target = torch.isfinite(target) & (target > 0)
     if not valid_target.any():
         raise ValueError("depth_l1_cm: the target depth has no valid pixel (finite and > 0)")
-    valid_pred = torch.isfinite(pred) & (pred > 0)
-    err = torch.where(valid_pred, (pred - target).abs(), target)[valid_target]
-    l1_cm = float(err.mean()) * 100.0
+    valid_pred = (torch.isfinite(pred) & (pred > 0))[valid_target]
+    abs_err = (pred[valid_target] - target[valid_target]).abs()
+    err = torch.where(valid_pred, abs_err, target[valid_target])
+    covered = abs_err[valid_pred]
+    return {
+        "depth_l1_cm": float(err.mean()) * 100.0,
+        "depth_l1_covered_cm": float(covered.mean()) * 100.0 if covered.numel() else None,
+        "depth_coverage": float(valid_pred.to(torch.float64).mean()),
+    }
+
+
+def depth_l1_cm(
+    pred: torch.Tensor, target: torch.Tensor, return_coverage: bool = False
+) -> float | tuple[float, float]:
+    """:func:`depth_errors`' ``depth_l1_cm`` (holes charged their target depth), and with
+    ``return_coverage`` also its ``depth_coverage``."""
+    errors = depth_errors(pred, target)
     if return_coverage:
-        return l1_cm, float(valid_pred[valid_target].to(torch.float64).mean())
-    return l1_cm
+        return errors["depth_l1_cm"], errors["depth_coverage"]
+    return errors["depth_l1_cm"]
 
 
 def ate_rmse(

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from nerfslam.config.schema import EvalConfig
-from nerfslam.eval.metrics import ate_rmse, depth_l1_cm, psnr, ssim, trajectory_length
+from nerfslam.eval.metrics import ate_rmse, depth_errors, psnr, ssim, trajectory_length
 from nerfslam.geometry.align import Sim3, align_poses
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.mapping.base import Mapper
@@ -79,21 +79,36 @@ class Evaluator:
             self._views[index] = (torch.from_numpy(rgb).to(self.device), torch.from_numpy(depth).to(self.device))
         return self._views[index]
 
-    def alignment(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> tuple[Sim3, dict[str, float]]:
+    def alignment(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> tuple[Sim3, dict]:
         """Sim(3) from the map frame to ground truth (:func:`align_poses` on the keyframe poses), and
         ``{"ate_rmse_cm", "trajectory_length_m", "sim3_scale"}``, the ATE after Umeyama's Sim(3) on
         the camera centres (evo's ``-as``; as given, and said so, when the keyframes are too few or
-        collinear for it)."""
+        collinear for it).
+
+        A trajectory that cannot be aligned with its orientations (mirrored: translation against
+        rotation, as a monocular start that picked the wrong decomposition gives) is no reason to
+        lose the run: the centres' Umeyama Sim(3) stands in, or the identity when there is none, and
+        ``alignment_error`` in the result says what failed and what was used instead.
+        """
         gt = torch.from_numpy(self.sequence.ground_truth.poses[frame_ids.numpy()])
-        known = torch.isfinite(gt).all(dim=(1, 2))
+        known = torch.isfinite(gt).all(dim=(1, 2)) & torch.isfinite(poses).all(dim=(1, 2))
         est_c, gt_c = poses[known][:, :3, 3].double(), gt[known][:, :3, 3]
-        extra: dict[str, float] = {"trajectory_length_m": trajectory_length(gt_c) if len(gt_c) > 1 else 0.0}
+        extra: dict = {"trajectory_length_m": trajectory_length(gt_c) if len(gt_c) > 1 else 0.0}
+        centres_sim3 = None
         try:
-            rmse, _ = ate_rmse(est_c, gt_c, align="sim3")
+            rmse, centres_sim3 = ate_rmse(est_c, gt_c, align="sim3")
         except ValueError as err:
             log.warning("ATE: Sim(3) alignment not possible (%s); trajectory compared as given", err)
             rmse = ate_rmse(est_c, gt_c, align="none")[0] if len(gt_c) else float("nan")
-        sim3 = align_poses(poses[known].double(), gt[known]) if len(gt_c) else Sim3.identity()
+        try:
+            if not len(gt_c):
+                raise ValueError("no keyframe has a ground-truth pose")
+            sim3 = align_poses(poses[known].double(), gt[known])
+        except ValueError as err:
+            fallback = "the camera centres' Sim(3)" if centres_sim3 is not None else "the identity"
+            sim3 = centres_sim3 if centres_sim3 is not None else Sim3.identity()
+            extra["alignment_error"] = f"{err}; evaluated with {fallback} instead"
+            log.warning("alignment with orientations failed: %s", extra["alignment_error"])
         extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale)
         return sim3, extra
 
@@ -112,8 +127,9 @@ class Evaluator:
         """Metrics of ``mapper`` per protocol, plus ATE of its keyframes.
 
         Returns ``{"train_views": {...}, "held_out": {...}, "ate_rmse_cm": f, "trajectory_length_m": f,
-        "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_coverage, frames`` and
-        ``per_frame`` lists.  ``final=False`` renders ``schedule_views`` views per protocol only.
+        "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
+        depth_coverage, frames`` and ``per_frame`` lists (see :func:`~nerfslam.eval.metrics.depth_errors`).
+        ``final=False`` renders ``schedule_views`` views per protocol only.
         """
         frame_ids, poses = mapper.keyframe_poses()
         if len(frame_ids) == 0:
@@ -139,7 +155,8 @@ class Evaluator:
         return result
 
     def _score(self, mapper: Mapper, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
-        per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_coverage": []}
+        per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_l1_covered_cm": [],
+                                             "depth_coverage": []}
         for index, c2w in pairs:
             rgb, depth = self._ground_truth_view(index)
             render = mapper.render(c2w.float(), self.intrinsics)
@@ -147,8 +164,9 @@ class Evaluator:
             per_frame["psnr"].append(psnr(pred_rgb, rgb))
             per_frame["ssim"].append(ssim(pred_rgb, rgb))
             if (depth > 0).any():
-                l1, coverage = depth_l1_cm(render.depth.to(self.device) * scale, depth, return_coverage=True)
-                per_frame["depth_l1_cm"].append(l1)
-                per_frame["depth_coverage"].append(coverage)
-        summary = {key: float(np.mean(values)) if values else None for key, values in per_frame.items()}
+                for key, value in depth_errors(render.depth.to(self.device) * scale, depth).items():
+                    per_frame[key].append(value)
+        # A frame with nothing covered has no covered L1: averaged over the frames that have one.
+        summary = {key: float(np.mean(kept)) if (kept := [v for v in values if v is not None]) else None
+                   for key, values in per_frame.items()}
         return {**summary, "frames": [i for i, _ in pairs], "per_frame": per_frame}

@@ -23,7 +23,7 @@ from nerfslam.engine.run_folder import FAILED_ATTEMPT
 PROTOCOLS = ("train_views", "held_out")
 """Evaluation protocols in ``results.json["metrics"]``, in table order (DESIGN.md section 6)."""
 
-IMAGE_METRICS = ("psnr", "ssim", "depth_l1_cm")
+IMAGE_METRICS = ("psnr", "ssim", "depth_l1_cm", "depth_l1_covered_cm", "depth_coverage")
 """Per-protocol metrics of ``results.json["metrics"][protocol]``."""
 
 CURVE_REQUIRED_COLUMNS = ("Iter", "Dt", "PSNR", "L1")

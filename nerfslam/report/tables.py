@@ -16,7 +16,7 @@ import io
 import math
 import re
 
-from nerfslam.report.collect import PROTOCOLS, RunResult, Sweep
+from nerfslam.report.collect import IMAGE_METRICS, PROTOCOLS, RunResult, Sweep
 
 PROTOCOL_CAPTIONS = {
     "train_views": "train views (keyframes, refined poses)",
@@ -48,8 +48,11 @@ class MetricRow:
 
 METRIC_ROWS = (
     MetricRow("depth_l1_cm", "Depth L1", "cm", lower_is_better=True),
+    MetricRow("depth_l1_covered_cm", "Depth L1 covered", "cm", lower_is_better=True),
     MetricRow("psnr", "PSNR", "dB", lower_is_better=False),
 )
+"""A method's rows: Depth L1 over every ground-truth pixel (a hole charged its depth), over the
+pixels the method covers, and PSNR (see :func:`nerfslam.eval.metrics.depth_errors`)."""
 
 
 @dataclasses.dataclass
@@ -146,8 +149,9 @@ def caption(table: ProtocolTable) -> str:
     """Plain-text caption naming the protocol."""
     return (
         f"Geometric (Depth L1, lower is better) and photometric (PSNR, higher is better) accuracy on "
-        f"{PROTOCOL_CAPTIONS[table.protocol]}; {_averaging_note(table)}; Avg. is the mean over the scenes "
-        f"(missing when a scene is); best in bold."
+        f"{PROTOCOL_CAPTIONS[table.protocol]}; Depth L1 over every ground-truth pixel (a hole costs its "
+        f"depth), and over the pixels the method covers; {_averaging_note(table)}; Avg. is the mean over "
+        f"the scenes (missing when a scene is); best in bold."
     )
 
 
@@ -229,7 +233,7 @@ def to_latex(tables: list[ProtocolTable], label_prefix: str = "results") -> str:
             out.append("    \\midrule")
             for i, row in enumerate(METRIC_ROWS):
                 arrow = "$\\downarrow$" if row.lower_is_better else "$\\uparrow$"
-                first = f"\\multirow{{2}}{{*}}{{\\textbf{{{latex_escape(method)}}}}}" if i == 0 else ""
+                first = f"\\multirow{{{len(METRIC_ROWS)}}}{{*}}{{\\textbf{{{latex_escape(method)}}}}}" if i == 0 else ""
                 cells = [
                     _latex_value(table.values.get((method, row.key, c)), table.is_best(method, row, c))
                     for c in table.columns
@@ -249,11 +253,11 @@ def to_latex(tables: list[ProtocolTable], label_prefix: str = "results") -> str:
 def to_csv(runs: list[RunResult]) -> str:
     """``table.csv``: one row per run and evaluated protocol.
 
-    Columns: run_id, variant, scene, protocol, psnr, ssim, depth_l1_cm, then ate_rmse_cm when any run
-    has one, then wall_s; missing values are empty cells.
+    Columns: run_id, variant, scene, protocol, psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
+    depth_coverage, then ate_rmse_cm when any run has one, then wall_s; missing values are empty cells.
     """
     with_ate = any(r.ate_rmse_cm is not None for r in runs)
-    fields = ["run_id", "variant", "scene", "protocol", "psnr", "ssim", "depth_l1_cm"]
+    fields = ["run_id", "variant", "scene", "protocol", *IMAGE_METRICS]
     fields += ["ate_rmse_cm"] * with_ate + ["wall_s"]
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
@@ -263,7 +267,7 @@ def to_csv(runs: list[RunResult]) -> str:
             if protocol not in run.metrics:
                 continue
             row = {"run_id": run.run_id, "variant": run.variant, "scene": run.scene, "protocol": protocol,
-                   **{k: run.metrics[protocol].get(k, "") for k in ("psnr", "ssim", "depth_l1_cm")},
+                   **{k: run.metrics[protocol].get(k, "") for k in IMAGE_METRICS},
                    "wall_s": "" if run.wall_s is None else run.wall_s}
             if with_ate:
                 row["ate_rmse_cm"] = "" if run.ate_rmse_cm is None else run.ate_rmse_cm

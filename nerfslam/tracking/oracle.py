@@ -67,8 +67,14 @@ class OracleTrackerConfig(ComponentConfig):
     outlier_max_ratio: float = 2.0
     """Outlier depths are the true depth times or divided by a factor between 1.25 and this."""
     outlier_flagged_fraction: float = 0.7
-    """Fraction of outliers whose reported variance includes their actual error; the others are
-    reported with the ordinary inlier variance."""
+    """``variance: exact_error``: fraction of outliers whose reported variance includes their actual
+    error; the others are reported with the ordinary inlier variance."""
+    variance: Literal["model", "exact_error"] = "model"
+    """Reported depth variance: ``model``, what an estimator of this noise could know, the noise
+    model's own variance at the pixel (inlier ``sigma^2`` plus the outliers' share,
+    ``outlier_fraction * E[outlier error^2]``), independent of the drawn noise; ``exact_error``, the
+    former behaviour and an upper bound on what weighting can gain: flagged outliers report
+    ``sigma^2 + error^2``, reading the error that was drawn."""
     flow_threshold_px: float = 2.5
     """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this, in pixels
     of the image downsampled by ``flow_downsample``."""
@@ -179,7 +185,10 @@ class DepthNoise:
         sign = np.where(rng.random(depth.shape) < 0.5, -1.0, 1.0)
         noisy = np.where(outlier, depth * np.exp(sign * log_ratio), noisy)
         flagged = outlier & (rng.random(depth.shape) < c.outlier_flagged_fraction)
-        variance = sigma**2 + np.where(flagged, (noisy - depth) ** 2, 0.0)
+        if c.variance == "exact_error":
+            variance = sigma**2 + np.where(flagged, (noisy - depth) ** 2, 0.0)
+        else:
+            variance = sigma**2 + c.outlier_fraction * outlier_relative_error_moment(c.outlier_max_ratio) * depth**2
         valid &= noisy > 0
         return NoisyDepth(
             depth=np.where(valid, noisy, 0.0).astype(np.float32),
@@ -190,11 +199,22 @@ class DepthNoise:
         )
 
 
+def outlier_relative_error_moment(max_ratio: float) -> float:
+    """``E[(d_out / d - 1)^2]`` of the outlier model: ``d_out = d * exp(+-u)``, ``u ~ U(log 1.25,
+    log max_ratio)``, either sign with probability 1/2."""
+    a, b = math.log(1.25), math.log(max_ratio)
+
+    def mean_exp(k: float) -> float:  # E[exp(k u)]
+        return math.exp(k * a) if b <= a else (math.exp(k * b) - math.exp(k * a)) / (k * (b - a))
+
+    return 0.5 * sum(mean_exp(2 * s) - 2 * mean_exp(s) + 1 for s in (1.0, -1.0))
+
+
 def _check_config(c: OracleTrackerConfig) -> None:
     def fail(key: str, why: str) -> ConfigError:
         return ConfigError(f"tracker.{key}: {why}, got {getattr(c, key)!r}")
 
-    choices = {"poses": ("gt", "noisy"), "depth": ("none", "gt", "noisy")}
+    choices = {"poses": ("gt", "noisy"), "depth": ("none", "gt", "noisy"), "variance": ("model", "exact_error")}
     for key, allowed in choices.items():
         if getattr(c, key) not in allowed:
             raise fail(key, "must be one of " + ", ".join(allowed))
@@ -246,9 +266,11 @@ class OracleTracker:
       Gaussian field correlated over ``noise_correlation_px`` pixels, as depth from coarse flow is;
     - outliers: a fraction ``outlier_fraction`` of pixels get ``z * r`` or ``z / r`` with
       ``log r ~ U(log 1.25, log outlier_max_ratio)``;
-    - reported variance: ``sigma^2`` for inliers; for a fraction ``outlier_flagged_fraction`` of the
-      outliers ``sigma^2 + error^2`` (large, as a covariance-aware tracker would flag them), for the
-      rest the ordinary ``sigma^2``: weighting by variance helps but does not remove every outlier;
+    - reported variance (``variance: model``, the default): the model's variance at the pixel,
+      ``sigma^2 + outlier_fraction * E[(d_out / d - 1)^2] * d^2``, the same whatever noise was drawn
+      (weighting can then only use the inlier noise's dependence on depth, texture and edges);
+      ``variance: exact_error``, an upper bound: for a fraction ``outlier_flagged_fraction`` of the
+      outliers ``sigma^2 + error^2`` (reading the drawn error), for the rest ``sigma^2``;
     - invalid pixels (no ground truth, or a non-positive draw): depth 0, variance inf.
 
     With ``depth: gt`` the reported variance is ``gt_depth_std_m^2``; with ``depth: none`` packets

@@ -9,7 +9,7 @@ from evo.core import metrics as evo_metrics
 from evo.core.trajectory import PoseTrajectory3D
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-from nerfslam.eval.metrics import ate_rmse, depth_l1_cm, psnr, ssim, trajectory_length
+from nerfslam.eval.metrics import ate_rmse, depth_errors, depth_l1_cm, psnr, ssim, trajectory_length
 from nerfslam.geometry.align import Sim3
 from nerfslam.geometry.lie import se3_exp, so3_exp
 
@@ -82,6 +82,11 @@ def test_depth_l1_counts_holes_with_the_target_depth():
     assert l1 == pytest.approx((0.1 + 2 + 0.5 + 4) / 4 * 100, rel=1e-6)
     assert coverage == pytest.approx(0.5)
     assert depth_l1_cm(target.nan_to_num(0.0), target) == 0.0
+    # Over the covered pixels only (targets 1 and 3): errors 0.1 and 0.5.
+    errors = depth_errors(pred, target)
+    assert errors["depth_l1_covered_cm"] == pytest.approx((0.1 + 0.5) / 2 * 100, rel=1e-6)
+    assert errors["depth_l1_cm"] == pytest.approx(l1) and errors["depth_coverage"] == coverage
+    assert depth_errors(torch.full_like(target, nan), target)["depth_l1_covered_cm"] is None
     with pytest.raises(ValueError, match="no valid pixel"):
         depth_l1_cm(pred, torch.zeros(2, 3))
     with pytest.raises(ValueError, match="shapes differ"):

@@ -123,7 +123,7 @@ def test_latex_table(experiment):
         assert protocol in block.split("\\caption{")[1]
         assert "\\texttt{room\\_0}" in block
     row = next(line for line in train.splitlines() if "weighted depth" in line)
-    assert "\\multirow{2}{*}{\\textbf{weighted depth}}" in row
+    assert "\\multirow{3}{*}{\\textbf{weighted depth}}" in row
     cells = [c.strip() for c in row.rstrip("\\ ").split("&")]
     assert cells[2:] == ["\\textbf{4.00}", "\\textbf{2.00}", "\\textbf{3.00}"]
     no_depth_held_l1 = next(line for line in held.splitlines() if "no depth" in line)
@@ -133,7 +133,8 @@ def test_latex_table(experiment):
 def test_csv_has_one_row_per_run_and_protocol(experiment):
     with open(experiment / "table.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["run_id", "variant", "scene", "protocol", "psnr", "ssim", "depth_l1_cm", "ate_rmse_cm", "wall_s"]
+    assert list(rows[0]) == ["run_id", "variant", "scene", "protocol", "psnr", "ssim", "depth_l1_cm",
+                             "depth_l1_covered_cm", "depth_coverage", "ate_rmse_cm", "wall_s"]
     assert len(rows) == 5 + 4  # five finished runs, four with held-out views
     first = rows[0]
     assert (first["run_id"], first["protocol"], float(first["psnr"]), float(first["ate_rmse_cm"]), float(first["wall_s"])) == \

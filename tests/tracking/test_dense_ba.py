@@ -56,6 +56,48 @@ def test_gradient_is_minus_cost_derivative():
         assert derivative == pytest.approx(-float(system.g_pose[k]), rel=1e-5, abs=1e-8)
 
 
+def test_depth_jacobian_blocks_match_finite_differences_of_the_cost():
+    """g_depth is minus the cost's derivative in each inverse depth; at zero residual (exact flow)
+    the Gauss-Newton P and E are the cost's exact second derivatives: d2/drho2 and d2/(drho dxi)."""
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=3, noise_px=0.0, seed=5)
+    fixed = torch.tensor([True, False, False])
+    gauge = Gauge(fixed, None, 0.0)
+    options = BAOptions(huber_px=1e6, depth_prior=0.0)
+    noisy = make_problem(keyframes=3, noise_px=0.5, seed=5)[3]
+    system, _ = linearize(poses, inv_depth, rays, noisy, intr, gauge, options)
+    exact, _ = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+    eps = 1e-5
+    informed = torch.nonzero(exact.p > 1e-3)
+    picks = informed[torch.randperm(len(informed), generator=torch.Generator().manual_seed(0))[:6]]
+
+    def cost(depths, targets, moved=poses):
+        return linearize(moved, depths, rays, targets, intr, gauge, options)[1]
+
+    def nudged(a, k, delta):
+        depths = inv_depth.clone()
+        depths[a, k] += delta
+        return depths
+
+    for a, k in picks.tolist():
+        first = (cost(nudged(a, k, eps), noisy) - cost(nudged(a, k, -eps), noisy)) / (2 * eps)
+        assert first == pytest.approx(-float(system.g_depth[a, k]), rel=1e-5, abs=1e-8)
+        second = (cost(nudged(a, k, eps), edges) - 2 * cost(inv_depth, edges) + cost(nudged(a, k, -eps), edges)) / eps**2
+        assert second == pytest.approx(float(exact.p[a, k]), rel=1e-3)
+        # E: the derivative of -g_depth[a, k] along each twist of each free pose, at zero residual
+        for q, pose_index in enumerate((1, 2)):
+            match = (exact.block_depth == a) & (exact.block_pose == q)
+            block = exact.blocks[match][0, k] if match.any() else torch.zeros(6, dtype=torch.float64)
+            for r in range(6):
+                step = torch.zeros(6, dtype=torch.float64)
+                step[r] = eps
+                plus, minus = poses.clone(), poses.clone()
+                plus[pose_index] = se3_exp(step) @ poses[pose_index]
+                minus[pose_index] = se3_exp(-step) @ poses[pose_index]
+                g_plus = linearize(plus, inv_depth, rays, edges, intr, gauge, options)[0].g_depth[a, k]
+                g_minus = linearize(minus, inv_depth, rays, edges, intr, gauge, options)[0].g_depth[a, k]
+                assert float(-(g_plus - g_minus) / (2 * eps)) == pytest.approx(float(block[r]), rel=1e-3, abs=1e-6)
+
+
 def test_bundle_adjustment_recovers_poses_and_depths():
     poses, inv_depth, rays, edges, intr = make_problem(keyframes=4, seed=3)
     gen = torch.Generator().manual_seed(0)

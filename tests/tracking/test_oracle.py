@@ -120,8 +120,8 @@ def _noisy_keyframes(room, **config):
     return draws, truth
 
 
-def test_reported_depth_variance_reflects_the_error(room):
-    draws, truth = _noisy_keyframes(room)
+def test_exact_error_variance_reflects_the_drawn_error(room):
+    draws, truth = _noisy_keyframes(room, variance="exact_error")
     error = np.stack([d.depth for d in draws]) - truth
     variance = np.stack([d.variance for d in draws])
     outlier = np.stack([d.outlier for d in draws])
@@ -137,6 +137,25 @@ def test_reported_depth_variance_reflects_the_error(room):
     unflagged = outlier & ~flagged
     assert np.allclose(variance[unflagged], np.stack([d.sigma for d in draws])[unflagged] ** 2, rtol=1e-4)
     assert np.all(np.abs(error[outlier]) >= 0.2 * truth[outlier] - 1e-4)
+
+
+def test_model_variance_does_not_depend_on_the_drawn_noise_and_matches_the_error_on_average(room):
+    from nerfslam.tracking.oracle import outlier_relative_error_moment
+
+    noise = DepthNoise(OracleTrackerConfig(variance="model"))
+    depth, image = room.depth(4), room.rgb(4)
+    a, b = (noise.sample(depth, image, np.random.default_rng(seed)) for seed in (1, 2))
+    both = np.isfinite(a.variance) & np.isfinite(b.variance)
+    assert both.mean() > 0.9 and not np.array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.variance[both], b.variance[both])
+    # The model's variance is the expected squared error: over many draws, per pixel class, the mean
+    # squared error of every valid pixel (outliers included) matches the mean reported variance.
+    draws, truth = _noisy_keyframes(room, variance="model")
+    error2 = (np.stack([d.depth for d in draws]) - truth) ** 2
+    variance = np.stack([d.variance for d in draws])
+    valid = np.isfinite(variance)
+    assert error2[valid].mean() == pytest.approx(variance[valid].mean(), rel=0.15)
+    assert outlier_relative_error_moment(2.0) == pytest.approx(0.27, abs=0.005)  # Monte Carlo: 0.2701
 
 
 def test_depth_noise_grows_with_depth_textureless_regions_and_edges():
