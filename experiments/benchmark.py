@@ -144,7 +144,7 @@ def bench_hashgrid(args: argparse.Namespace) -> dict:
     try:
         seconds = interleaved_medians(steps, args.repeats, args.warmup)
     finally:
-        hashgrid_fused.simd_path("avx512")
+        hashgrid_fused.simd_path(hashgrid_fused.DEFAULT_SIMD_CAP)
     for impl in implementations:
         entry = {}
         for key, value in seconds.items():
@@ -166,26 +166,28 @@ def bench_hashgrid(args: argparse.Namespace) -> dict:
 
 
 MAPPER_PATHS = {
-    "avx512+bf16": dict(simd="avx512", mlp_precision="bfloat16"),
-    "avx512+bf16+refine_poses": dict(simd="avx512", mlp_precision="bfloat16", refine_poses=True),
-    "avx2+fp32": dict(simd="avx2", mlp_precision="float32"),
-    "avx2+fp32+refine_poses": dict(simd="avx2", mlp_precision="float32", refine_poses=True),
-    "scalar+fp32": dict(simd="scalar", mlp_precision="float32"),
+    "avx512+bf16": dict(cpu="native", simd="avx512", mlp_precision="bfloat16"),
+    "avx2+bf16": dict(cpu="native", simd="avx2", mlp_precision="bfloat16"),
+    "avx2+bf16+refine_poses": dict(cpu="native", simd="avx2", mlp_precision="bfloat16", refine_poses=True),
+    "avx2+fp32": dict(cpu="avx2", simd="avx2", mlp_precision="float32"),
+    "avx2+fp32+refine_poses": dict(cpu="avx2", simd="avx2", mlp_precision="float32", refine_poses=True),
+    "scalar+fp32": dict(cpu="avx2", simd="scalar", mlp_precision="float32"),
 }
-"""Mapper configurations timed on each CPU path (fused hash grid, stratified samples, HASHGRID_CONFIG).
-Pose refinement adds the hash grid's point gradient (about one more forward) and the poses' Adam."""
+"""Mapper configurations timed on each CPU path (fused hash grid, stratified samples, HASHGRID_CONFIG):
+``cpu`` native, or ``avx2``: oneDNN and ATen capped as on a CPU without AVX-512 (:data:`CPU_CAPS`);
+``simd`` the hash kernel's path; on a native bf16 CPU, ``avx2+bf16`` is what the defaults pick.  Pose
+refinement adds the hash grid's point gradient (about one more forward) and the poses' Adam."""
 
 CPU_CAPS = {
-    "avx512": {},
+    "native": {},
     "avx2": {"ONEDNN_MAX_CPU_ISA": "AVX2", "DNNL_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"},
-    "scalar": {"ONEDNN_MAX_CPU_ISA": "AVX2", "DNNL_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"},
 }
-"""Environment that makes oneDNN and ATen behave as on a CPU without AVX-512, for each path: set
-before torch is imported, in a fresh process (the ``scalar`` path is the hash kernel's fallback on
-such a CPU, not a CPU without AVX2)."""
+"""Environment that makes oneDNN and ATen behave as on a CPU without AVX-512 (set before torch is
+imported, in a fresh process); there ``scalar`` is the hash kernel's fallback, not a CPU without AVX2."""
 
-MAPPER_TARGETS = {"avx2+fp32": 7.0, "avx512+bf16": 6.2}
-"""Steps/s a path must reach (avx512: today's figure before the AVX2 work, 6.2-7.4)."""
+MAPPER_TARGETS = {"avx2+fp32": 7.0, "avx2+bf16": 6.2}
+"""Steps/s a path must reach: the lower path's target, and the fastest path's figure before the
+AVX2 work (6.2-7.4 on the development machines then)."""
 
 
 def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, seed: int = 0):
@@ -211,27 +213,53 @@ def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, see
     )
 
 
-def _mapper_on_path(name: str, args: argparse.Namespace) -> dict:
-    """In a fresh process whose oneDNN/ATen are capped (:data:`CPU_CAPS`): the mapper of path ``name``
-    timed for ``--repeats`` steps after ``--warmup`` (median), and the peak RSS of those steps."""
+def _build_mapper(name: str, args: argparse.Namespace):
+    """The mapper of path ``name`` with the benchmark's keyframes, and its hash-kernel path."""
     from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig
 
-    torch.set_num_threads(args.threads)
     options = dict(MAPPER_PATHS[name])
     simd = options.pop("simd")
-    assert hashgrid_fused.simd_path(simd) == simd
+    options.pop("cpu")
     config = NeRFMapperConfig(**HASHGRID_CONFIG, **options, hashgrid_implementation="fused",
                               rays_per_batch=args.mapper_rays, samples_per_ray=args.mapper_samples)
     mapper = NeRFMapper(config, seed=args.seed, bounds=[[-3.0, -3.0, -3.0], [3.0, 3.0, 3.0]])
     mapper.add_packet(_mapper_packet(seed=args.seed))
-    start = time.perf_counter()
-    mapper.step()
-    first_step_s = time.perf_counter() - start
-    seconds = interleaved_medians({name: mapper.step}, args.repeats, args.warmup)[name]
-    return {"step_s": round(seconds["wall_s"], 4), "step_cpu_s": round(seconds["cpu_s"], 4),
-            "steps_per_s": round(1 / seconds["wall_s"], 2), "first_step_s": round(first_step_s, 2),
-            "peak_rss_mb": round(peak_rss_mb(), 1), "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "hashgrid_simd": hashgrid_fused.simd_path(), "mlp_precision": mapper.mlp_precision}
+    return mapper, simd
+
+
+def _mapper_group(names: list[str], args: argparse.Namespace) -> dict:
+    """In a fresh process (whose oneDNN/ATen the caller capped): the mappers of ``names`` timed
+    interleaved, ``--repeats`` steps each after ``--warmup`` (medians), so that they share the load."""
+    torch.set_num_threads(args.threads)
+    mappers, first_step_s = {}, {}
+    for name in names:
+        mapper, simd = _build_mapper(name, args)
+        hashgrid_fused.simd_path(simd)
+        start = time.perf_counter()
+        mapper.step()
+        first_step_s[name] = time.perf_counter() - start
+        mappers[name] = (mapper, simd)
+
+    def step(mapper, simd):
+        hashgrid_fused.simd_path(simd)
+        mapper.step()
+
+    seconds = interleaved_medians({n: (lambda m=m, s=s: step(m, s)) for n, (m, s) in mappers.items()},
+                                  args.repeats, args.warmup)
+    return {name: {"step_s": round(seconds[name]["wall_s"], 4), "step_cpu_s": round(seconds[name]["cpu_s"], 4),
+                   "steps_per_s": round(1 / seconds[name]["wall_s"], 2), "first_step_s": round(first_step_s[name], 2),
+                   "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(), "hashgrid_simd": simd,
+                   "mlp_precision": mapper.mlp_precision}
+            for name, (mapper, simd) in mappers.items()}
+
+
+def _mapper_memory(name: str, args: argparse.Namespace) -> dict[str, float] | None:
+    """Peak RSS of a fresh process building the mapper of ``name`` and taking 4 steps."""
+    torch.set_num_threads(args.threads)
+    mapper, simd = _build_mapper(name, args)
+    hashgrid_fused.simd_path(simd)
+    mapper.step()  # the first step allocates the optimiser state
+    return first_call_memory(lambda: [mapper.step() for _ in range(3)])
 
 
 def in_fresh_process_with(env: dict[str, str], fn: Callable, *args):
@@ -250,17 +278,23 @@ def in_fresh_process_with(env: dict[str, str], fn: Callable, *args):
 
 def bench_mapper(args: argparse.Namespace) -> dict:
     """Full NeRF mapper steps/s (sampling, field, rendering, loss, backward, Adam) at ``--mapper-rays``
-    x ``--mapper-samples`` on every CPU path this machine can run, each in its own process with the
-    lower paths forced (:data:`MAPPER_PATHS`, :data:`CPU_CAPS`)."""
+    x ``--mapper-samples`` on every CPU path this machine can run (:data:`MAPPER_PATHS`): one fresh
+    process per ``cpu`` setting, its paths interleaved there; the peak RSS of each in its own process."""
     result: dict = {"hashgrid": HASHGRID_CONFIG, "rays": args.mapper_rays, "samples_per_ray": args.mapper_samples}
     if hashgrid_fused.load_kernel() is None:
         return {**result, "unavailable": hashgrid_fused.kernel_error()}
     runnable = hashgrid_fused.simd_paths()
+    groups: dict[str, list[str]] = {}
     for name, options in MAPPER_PATHS.items():
         if options["simd"] not in runnable:
             result[name] = {"skipped": f"this CPU cannot run the {options['simd']} hash kernel"}
-            continue
-        result[name] = in_fresh_process_with(CPU_CAPS[options["simd"]], _mapper_on_path, name, args)
+        else:
+            groups.setdefault(options["cpu"], []).append(name)
+    for cpu, names in groups.items():
+        timings = in_fresh_process_with(CPU_CAPS[cpu], _mapper_group, names, args)
+        for name in names:
+            memory = in_fresh_process_with(CPU_CAPS[cpu], _mapper_memory, name, args)
+            result[name] = {**timings[name], "memory": memory}
     result["targets"] = {name: {"steps_per_s_min": low, "met": result[name].get("steps_per_s", 0) >= low}
                          for name, low in MAPPER_TARGETS.items() if "steps_per_s" in result.get(name, {})}
     return result

@@ -36,11 +36,19 @@ the scalar one."""
 
 SIMD_PATHS = ("scalar", "avx2", "avx512")
 """The kernel's paths for float tables with two features per level, narrowest first (the C kernel's
-``SIMD_SCALAR``, ``SIMD_AVX2``, ``SIMD_AVX512``); the widest the CPU runs serves unless capped."""
+``SIMD_SCALAR``, ``SIMD_AVX2``, ``SIMD_AVX512``); the widest the CPU runs up to a cap serves."""
+
+DEFAULT_SIMD_CAP = "avx2"
+"""The cap in force unless asked otherwise: AVX-512 is opt-in.  On the 2-core Xeon (AVX-512, AMX) of
+the development machines, 2^17 points at the default grid took 25.5 ms forward on the AVX2 path,
+38.3 ms scalar and 42.4 ms with AVX-512 (forward+backward 78.5 / 91.0 / 91.0 ms; benchmark.py,
+medians of 7): its 16-wide gathers were slower than 8-wide ones, as Intel's gather microcode
+mitigation (Downfall, 2023) makes them on many CPUs.  The paths are bit-identical, so the choice
+changes speed only."""
 
 SIMD_ENV = "NERFSLAM_HASHGRID_SIMD"
-"""Environment variable that caps the path when the kernel loads (``scalar``, ``avx2``, ``avx512``):
-how a machine with AVX-512 tests and measures what a CPU without it runs."""
+"""Environment variable that sets the cap when the kernel loads (``scalar``, ``avx2``, ``avx512``):
+how a machine with AVX-512 tests and measures what a CPU without it runs, or opts in to AVX-512."""
 
 KERNEL_DTYPES = (torch.float32, torch.float64)
 """Table/point dtypes the kernel is built for."""
@@ -129,9 +137,7 @@ def load_kernel() -> ctypes.CDLL | None:
                 raise RuntimeError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r})")
             lib = ctypes.CDLL(str(_build_cached(compiler)))
             _declare(lib)
-            requested = os.environ.get(SIMD_ENV)
-            if requested:
-                lib.hashgrid_simd(_path_index(requested, SIMD_ENV))
+            lib.hashgrid_simd(_path_index(os.environ.get(SIMD_ENV) or DEFAULT_SIMD_CAP, SIMD_ENV))
         except (OSError, RuntimeError, AttributeError) as exc:
             error = str(exc)
         _state["lib"], _state["error"] = lib, error
@@ -146,8 +152,9 @@ def _path_index(name: str, source: str) -> int:
 
 def simd_path(cap: str | None = None) -> str:
     """The path that serves float tables with 2 features per level (vector paths are bit-identical to
-    the scalar loops): the widest this CPU runs, at most ``cap`` when given (which stays in force, for
-    tests and benchmarks; ``"avx512"`` lifts it).  ``"scalar"`` without a kernel."""
+    the scalar loops): the widest this CPU runs up to the cap (:data:`DEFAULT_SIMD_CAP`, or
+    :data:`SIMD_ENV`), or up to ``cap`` when given, which then stays in force (tests, benchmarks).
+    ``"scalar"`` without a kernel."""
     lib = load_kernel()
     if lib is None:
         return "scalar"

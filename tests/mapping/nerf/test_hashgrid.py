@@ -286,7 +286,7 @@ def test_vector_kernels_are_bit_identical_to_the_scalar_loops(path, config, dtyp
             features.backward(grad_out)
             results[cap] = features.detach(), x.grad
     finally:
-        hashgrid_fused.simd_path("avx512")
+        hashgrid_fused.simd_path(hashgrid_fused.DEFAULT_SIMD_CAP)
     (features, point_grad), (scalar_features, scalar_point_grad) = results[path], results["scalar"]
     assert bool(features[13].isnan().all()) and not features[14:].isnan().any()
     assert torch.equal(features.view(bits), scalar_features.view(bits))
