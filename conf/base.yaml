@@ -18,6 +18,6 @@ trainer:
   frames_per_step: 1
   eval_every_s: 10
 eval:
-  protocols: [train_views, held_out]
+  protocols: [train_views, held_out, novel_views]   # novel_views where the dataset has them (synthetic)
   held_out_stride: 5
   schedule_views: 4

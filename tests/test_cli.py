@@ -2,28 +2,13 @@
 
 import subprocess
 import sys
-import textwrap
 
 import pytest
 
 import toy_components  # noqa: F401
 from nerfslam.cli import main
 
-EXP = textwrap.dedent("""
-    name: cli_toy
-    plugins: [toy_components]
-    dataset: {name: toy, frames: 8, sleep_s: 0.0}
-    tracker: {name: toy, every: 2}
-    covariance: {name: toy}
-    mapper: {name: toy}
-    trainer: {max_steps: 10, eval_every_steps: 5, progress: false}
-    log: {tensorboard: false}
-    sweep:
-      variants:
-        no depth: {mapper.rate: 0.1}
-        raw depth: {mapper.rate: 0.25}
-        weighted depth: {mapper.rate: 0.3}
-""")
+EXP = toy_components.THREE_VARIANT_SWEEP.format(name="cli_toy")
 
 
 @pytest.fixture

@@ -18,23 +18,9 @@ from nerfslam.cli import main
 from nerfslam.config import load_experiment
 from nerfslam.engine import out_folder, run_folder
 from nerfslam.engine.experiment import run_experiment
-from nerfslam.engine.out_folder import OutputFolderError, hold_experiment_folder
+from nerfslam.engine.out_folder import hold_experiment_folder
 
-EXP = textwrap.dedent("""
-    name: fault_toy
-    plugins: [toy_components]
-    dataset: {name: toy, frames: 8}
-    tracker: {name: toy, every: 2}
-    covariance: {name: toy}
-    mapper: {name: toy}
-    trainer: {max_steps: 10, eval_every_steps: 5, progress: false}
-    log: {tensorboard: false}
-    sweep:
-      variants:
-        no depth: {mapper.rate: 0.1}
-        raw depth: {mapper.rate: 0.25}
-        weighted depth: {mapper.rate: 0.3}
-""")
+EXP = toy_components.THREE_VARIANT_SWEEP.format(name="fault_toy")
 SLOW = ["dataset.sleep_s=0.15"]
 """~1.2 s of frame reading per run: time to kill or interrupt a sweep between runs."""
 

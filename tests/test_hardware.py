@@ -55,7 +55,7 @@ def test_nerf_mapper_resolves_auto_before_building_its_field(cpu):
 def test_results_json_records_the_hardware(tmp_path):
     import textwrap
 
-    import toy_components  # noqa: F401
+    import toy_components  # noqa: F401  (registers the toy components)
     from nerfslam.config import load_experiment
     from nerfslam.engine.run import run
     from nerfslam.mapping.nerf import hashgrid_fused

@@ -21,12 +21,30 @@ from nerfslam.tracking.packet import KeyframePacket
 
 WALL_Z = 2.0
 
+THREE_VARIANT_SWEEP = """
+name: {name}
+plugins: [toy_components]
+dataset: {{name: toy, frames: 8}}
+tracker: {{name: toy, every: 2}}
+covariance: {{name: toy}}
+mapper: {{name: toy}}
+trainer: {{max_steps: 10, eval_every_steps: 5, progress: false}}
+log: {{tensorboard: false}}
+sweep:
+  variants:
+    no depth: {{mapper.rate: 0.1}}
+    raw depth: {{mapper.rate: 0.25}}
+    weighted depth: {{mapper.rate: 0.3}}
+"""
+"""An experiment file of three toy runs, the name to be formatted in (the command-line tests')."""
+
 
 class ToyGroundTruth:
     def __init__(self, poses: np.ndarray, depth: np.ndarray):
         self.poses = poses
         self._depth = depth
         self.mesh_path = None
+        self.novel_views = None
 
     def depth(self, i: int) -> np.ndarray:
         return self._depth

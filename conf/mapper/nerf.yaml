@@ -10,7 +10,7 @@ guided_std_range: 3.0
 guided_min_std: 0.02
 depth_loss: weighted        # none | raw (unit variance) | weighted (Mahalanobis, tracker variance)
 depth_weight: 1.0           # lambda_D
-depth_variance_floor: 1.0e-4  # m^2: no pixel weighs more than one known to 1 cm
+depth_variance_floor: 1.0e-4  # map units^2 (m^2 with metric poses): no pixel weighs more than one known to 1 unit/100
 depth_weights_normalized: true  # weighted: weights 1/var rescaled to mean 1 (the scale of raw)
 refine_poses: false
 lr_pose: 1.0e-3

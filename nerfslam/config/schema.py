@@ -35,7 +35,7 @@ class TrainerConfig:
 class EvalConfig:
     """Which views are rendered and compared to ground truth, and at what resolution."""
 
-    protocols: list[str] = dataclasses.field(default_factory=lambda: ["train_views", "held_out"])
+    protocols: list[str] = dataclasses.field(default_factory=lambda: ["train_views", "held_out", "novel_views"])
     """Protocols to report: ``train_views`` (keyframes from refined poses) and ``held_out``
     (non-keyframes from ground-truth poses mapped into the map by the Sim(3) alignment)."""
     width: int = 0

@@ -106,6 +106,8 @@ class GroundTruth:
             unknown.
         mesh_path: the scene's ground-truth mesh, or None.
         intrinsics: of :meth:`depth`.
+        novel_views: views off the camera path (frames with depth and pose, at the same resolution),
+            or None when the dataset has none (the synthetic benchmark's ``novel/`` folder).
     """
 
     def __init__(
@@ -114,11 +116,13 @@ class GroundTruth:
         depth: Callable[[int], np.ndarray | None],
         intrinsics: Intrinsics,
         mesh_path: Path | None = None,
+        novel_views: Sequence | None = None,
     ) -> None:
         self.poses = poses
         self._depth = depth
         self.intrinsics = intrinsics
         self.mesh_path = mesh_path
+        self.novel_views = novel_views
         self._bounds: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -186,6 +190,7 @@ class Sequence:
         intrinsics: Intrinsics,
         fps: float,
         mesh_path: Path | None = None,
+        novel_views: Sequence | None = None,
     ) -> None:
         if not files.rgb:
             raise DataError(f"{source}: no frames")
@@ -206,8 +211,11 @@ class Sequence:
         self._files = files
         self.native_intrinsics = intrinsics
         self.intrinsics = intrinsics.scaled(*_target_size(intrinsics, config.width, config.height))
+        if novel_views is not None and novel_views.intrinsics != self.intrinsics:
+            raise DataError(f"{novel_views.source}: novel views are {novel_views.intrinsics}, the sequence "
+                            f"{self.intrinsics}")
         self.ground_truth = GroundTruth(
-            files.poses[self.native_indices].astype(np.float64), self._depth, self.intrinsics, mesh_path
+            files.poses[self.native_indices].astype(np.float64), self._depth, self.intrinsics, mesh_path, novel_views
         )
 
     def __len__(self) -> int:

@@ -13,13 +13,14 @@ from typing import Any, TextIO
 
 from nerfslam.config.schema import TrainerConfig
 from nerfslam.engine.callbacks import Callback, RunState
+from nerfslam.eval.protocols import PROTOCOLS
 from nerfslam.tracking.packet import KeyframePacket
 
 log = logging.getLogger(__name__)
 
 CSV_COLUMNS = (
     "Iter", "Dt", "PSNR", "L1", "SSIM", "HeldOut_PSNR", "HeldOut_L1", "HeldOut_SSIM",
-    "ATE_cm", "Keyframes", "Frames", "Loss", "EvalError",
+    "Novel_PSNR", "Novel_L1", "Novel_SSIM", "ATE_cm", "Keyframes", "Frames", "Loss", "EvalError",
 )
 """``Iter,Dt,PSNR,L1`` first (the names of NeRF-SLAM's convergence CSVs; train-view PSNR [dB] and
 Depth L1 [cm], Dt the mapping seconds excluding evaluation), then the rest."""
@@ -40,6 +41,9 @@ def csv_row(state: RunState, metrics: dict[str, Any]) -> dict[str, Any]:
         "HeldOut_PSNR": _value(metrics, "held_out", "psnr"),
         "HeldOut_L1": _value(metrics, "held_out", "depth_l1_cm"),
         "HeldOut_SSIM": _value(metrics, "held_out", "ssim"),
+        "Novel_PSNR": _value(metrics, "novel_views", "psnr"),
+        "Novel_L1": _value(metrics, "novel_views", "depth_l1_cm"),
+        "Novel_SSIM": _value(metrics, "novel_views", "ssim"),
         "ATE_cm": metrics.get("ate_rmse_cm", ""),
         "Keyframes": state.keyframes,
         "Frames": state.frames_tracked,
@@ -85,7 +89,7 @@ class TensorBoardLogger(Callback):
             self._writer.add_scalar(f"train/{key}", value, state.step)
 
     def on_evaluate(self, state: RunState, metrics: dict[str, Any]) -> None:
-        for protocol in ("train_views", "held_out"):
+        for protocol in PROTOCOLS:
             for key, value in (metrics.get(protocol) or {}).items():
                 if isinstance(value, float) and math.isfinite(value):
                     self._writer.add_scalar(f"{protocol}/{key}", value, state.step)

@@ -1,4 +1,4 @@
-"""The two evaluation protocols (DESIGN.md section 6): which views are rendered, from which poses.
+"""The evaluation protocols (DESIGN.md section 6): which views are rendered, from which poses.
 
 - ``train_views``: keyframes rendered from the mapper's (refined) poses, compared with the input
   image and the ground-truth depth (the paper's protocol; it flatters a method that overfits).
@@ -6,7 +6,10 @@
   the map frame by the Sim(3) that aligns the estimated keyframe poses to ground truth, orientations
   included (:func:`nerfslam.geometry.align.align_poses`; the ATE is still evo's Umeyama on the
   centres alone, whose rotation a near-straight path leaves loose by degrees, which would misplace
-  every held-out render by pixels).
+  every held-out render by pixels).  They are a frame or two from a keyframe: close to interpolation.
+- ``novel_views``: views off the camera path (tens of centimetres aside, tens of degrees turned; the
+  synthetic benchmark's ``novel/`` folder), never seen by tracker or mapper, brought into the map
+  like held-out views.  Datasets without them leave the protocol out, saying so once.
 
 Monocular scale: one global scale from that alignment converts rendered depth (map units) to
 metres; there is no per-image scale fit.  The evaluator reads ground truth only through the
@@ -33,7 +36,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-PROTOCOLS = ("train_views", "held_out")
+PROTOCOLS = ("train_views", "held_out", "novel_views")
 
 
 def spread(items: list[int], count: int) -> list[int]:
@@ -63,12 +66,18 @@ class Evaluator:
         native = sequence.intrinsics
         width, height = config.width or native.width, config.height or native.height
         self.intrinsics: Intrinsics = native if (width, height) == (native.width, native.height) else native.scaled(width, height)
-        self._views: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._views: dict[tuple[bool, int], tuple[torch.Tensor, torch.Tensor]] = {}  # (novel?, index)
+        self.novel = sequence.ground_truth.novel_views if "novel_views" in config.protocols else None
+        if "novel_views" in config.protocols and self.novel is None:
+            log.info("eval: %s has no novel views; the novel_views protocol is left out", sequence.name)
 
-    def _ground_truth_view(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``rgb (H, W, 3)`` and ``depth (H, W)`` (metres, 0 invalid) of frame ``index`` at eval size."""
-        if index not in self._views:
-            frame = self.sequence[index]
+    def _ground_truth_view(self, protocol: str, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``rgb (H, W, 3)`` and ``depth (H, W)`` (metres, 0 invalid) at eval size of frame ``index``
+        of the sequence, or of novel view ``index`` for the ``novel_views`` protocol."""
+        source = self.novel if protocol == "novel_views" else self.sequence
+        key = (source is self.novel, index)
+        if key not in self._views:
+            frame = source[index]
             size = (self.intrinsics.width, self.intrinsics.height)
             rgb, depth = frame.rgb, frame.depth
             if depth is None:
@@ -76,8 +85,8 @@ class Evaluator:
             if rgb.shape[1::-1] != size:
                 rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
                 depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
-            self._views[index] = (torch.from_numpy(rgb).to(self.device), torch.from_numpy(depth).to(self.device))
-        return self._views[index]
+            self._views[key] = (torch.from_numpy(rgb).to(self.device), torch.from_numpy(depth).to(self.device))
+        return self._views[key]
 
     def alignment(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> tuple[Sim3, dict]:
         """Sim(3) from the map frame to ground truth (:func:`align_poses` on the keyframe poses), and
@@ -112,9 +121,11 @@ class Evaluator:
         extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale)
         return sim3, extra
 
-    def ground_truth_pose_in_map(self, index: int, to_map: Sim3) -> torch.Tensor:
-        """Frame ``index``'s ground-truth camera-to-world ``(4, 4)`` moved into the map frame."""
-        return to_map.apply_poses(torch.from_numpy(self.sequence.ground_truth.poses[index])[None])[0].float()
+    def ground_truth_pose_in_map(self, index: int, to_map: Sim3, novel: bool = False) -> torch.Tensor:
+        """Frame ``index``'s (or novel view ``index``'s) ground-truth camera-to-world ``(4, 4)`` moved
+        into the map frame."""
+        poses = self.novel.ground_truth.poses if novel else self.sequence.ground_truth.poses
+        return to_map.apply_poses(torch.from_numpy(poses[index])[None])[0].float()
 
     def render_frame(self, mapper: Mapper, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Render frame ``index`` from its ground-truth pose brought into the map: ``rgb (H, W, 3)``
@@ -126,8 +137,8 @@ class Evaluator:
     def evaluate(self, mapper: Mapper, final: bool = True) -> dict:
         """Metrics of ``mapper`` per protocol, plus ATE of its keyframes.
 
-        Returns ``{"train_views": {...}, "held_out": {...}, "ate_rmse_cm": f, "trajectory_length_m": f,
-        "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
+        Returns ``{"train_views": {...}, "held_out": {...}, "novel_views": {...}, "ate_rmse_cm": f,
+        "trajectory_length_m": f, "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
         depth_coverage, frames`` and ``per_frame`` lists (see :func:`~nerfslam.eval.metrics.depth_errors`).
         ``final=False`` renders ``schedule_views`` views per protocol only.
         """
@@ -149,16 +160,22 @@ class Evaluator:
                 if i not in keyframes and np.isfinite(gt_poses[i]).all()
             ]
             views["held_out"] = [(i, self.ground_truth_pose_in_map(i, to_map)) for i in spread(candidates, count)]
+        if self.novel is not None:
+            views["novel_views"] = [(v, self.ground_truth_pose_in_map(v, to_map, novel=True))
+                                    for v in spread(list(range(len(self.novel))), count)]
         for protocol, pairs in views.items():
             if pairs:
-                result[protocol] = self._score(mapper, pairs, sim3.scale)
+                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale)
+            elif final:
+                log.warning("eval: no %s view to render (every candidate is a keyframe?); the protocol is "
+                            "missing from this run's results", protocol)
         return result
 
-    def _score(self, mapper: Mapper, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
+    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
         per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_l1_covered_cm": [],
                                              "depth_coverage": []}
         for index, c2w in pairs:
-            rgb, depth = self._ground_truth_view(index)
+            rgb, depth = self._ground_truth_view(protocol, index)
             render = mapper.render(c2w.float(), self.intrinsics)
             pred_rgb = render.rgb.to(self.device).float().clamp(0, 1)
             per_frame["psnr"].append(psnr(pred_rgb, rgb))

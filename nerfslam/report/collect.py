@@ -20,7 +20,7 @@ import numpy as np
 
 from nerfslam.engine.run_folder import FAILED_ATTEMPT
 
-PROTOCOLS = ("train_views", "held_out")
+PROTOCOLS = ("train_views", "held_out", "novel_views")
 """Evaluation protocols in ``results.json["metrics"]``, in table order (DESIGN.md section 6)."""
 
 IMAGE_METRICS = ("psnr", "ssim", "depth_l1_cm", "depth_l1_covered_cm", "depth_coverage")
@@ -51,6 +51,9 @@ class RunResult:
             :func:`scheduled_evaluations`); None when the run has no metrics.csv or it has no rows.
         stale: the last line of the error of a later attempt that failed, when one did: the values
             are this earlier, finished run's, not the current config's.
+        tracker_ate_rmse_cm: the tracker's own keyframe ATE, before any refinement by the mapper.
+        sim3_scale: the scale of the Sim(3) that aligned the map to ground truth (1 for metric maps).
+        views: ``{protocol: views scored}``.
     """
 
     run_id: str
@@ -63,6 +66,9 @@ class RunResult:
     experiment: str | None
     curve: dict[str, np.ndarray] | None
     stale: str | None = None
+    tracker_ate_rmse_cm: float | None = None
+    sim3_scale: float | None = None
+    views: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass
@@ -178,6 +184,9 @@ def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
         experiment=data.get("experiment"),
         curve=scheduled_evaluations(read_curve(curve_path)) if curve_path.is_file() else None,
         stale=_last_error_line(failed_attempt) if failed_attempt.is_file() else None,
+        tracker_ate_rmse_cm=_number(data["metrics"].get("tracker_ate_rmse_cm")),
+        sim3_scale=_number(data["metrics"].get("sim3_scale")),
+        views={p: len(b.get("frames") or []) for p in PROTOCOLS if isinstance(b := data["metrics"].get(p), dict)},
     )
 
 

@@ -21,6 +21,7 @@ from nerfslam.report.collect import IMAGE_METRICS, PROTOCOLS, RunResult, Sweep
 PROTOCOL_CAPTIONS = {
     "train_views": "train views (keyframes, refined poses)",
     "held_out": "held-out views (non-keyframes, GT poses Sim(3)-aligned)",
+    "novel_views": "novel views (off the camera path, never seen by tracker or mapper, GT poses Sim(3)-aligned)",
 }
 
 AVERAGE = "Avg."
@@ -181,6 +182,8 @@ def to_markdown(tables: list[ProtocolTable], sweep: Sweep) -> str:
                 name = f"**{_md_escape(method)}**" if i == 0 else ""
                 out.append(f"| {name} | {row.label} {arrow} | " + " | ".join(cells) + " |")
         out.append("")
+    if sweep.runs:
+        out += trajectory_table(sweep.runs)
     stale = [r for r in sweep.runs if r.stale]
     if stale:
         out += ["## Stale results", "", f"Cells marked {STALE_MARK} show an earlier finished run: its rerun failed "
@@ -196,6 +199,25 @@ def to_markdown(tables: list[ProtocolTable], sweep: Sweep) -> str:
         out += [f"- `{run_id}`" for run_id in sweep.unfinished]
         out.append("")
     return "\n".join(out)
+
+
+def trajectory_table(runs: list[RunResult]) -> list[str]:
+    """Markdown lines: per run, the keyframe ATE after the mapper (and the tracker's own), the
+    Sim(3) scale that aligned the map, and how many views each protocol scored."""
+    def number(value: float | None, digits: int = DECIMALS) -> str:
+        return MISSING if value is None else f"{value:.{digits}f}"
+
+    out = ["## Trajectory and views", "",
+           "Keyframe ATE RMSE after Sim(3) alignment (evo's `-as`), as mapped and as tracked; the Sim(3) "
+           "scale brings the map to metres; the views each protocol scored.", "",
+           "| Method | Scene | ATE [cm] | tracker ATE [cm] | Sim(3) scale | " +
+           " | ".join(f"{p} views" for p in PROTOCOLS) + " |",
+           "|---|---|---:|---:|---:|" + "---:|" * len(PROTOCOLS)]
+    for run in runs:
+        views = " | ".join(str(run.views[p]) if p in run.views else MISSING for p in PROTOCOLS)
+        out.append(f"| {_md_escape(run.variant)} | {_md_escape(run.scene)} | {number(run.ate_rmse_cm)} | "
+                   f"{number(run.tracker_ate_rmse_cm)} | {number(run.sim3_scale, 4)} | {views} |")
+    return out + [""]
 
 
 _LATEX_SPECIAL = {

@@ -15,8 +15,11 @@ the depths gives the reduced camera system ``H_T = C - E P^-1 E^T`` (paper Sec. 
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import torch
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -142,7 +145,11 @@ def cholesky_with_jitter(H: torch.Tensor, attempts: int = 6) -> torch.Tensor:
     scale = H.diagonal().abs().mean().clamp_min(1e-30)
     eye = torch.eye(H.shape[0], dtype=H.dtype, device=H.device)
     for k in range(attempts):
-        L, info = torch.linalg.cholesky_ex(H + eye * scale * 10.0 ** (-10 + 2 * k))
+        jitter = float(scale) * 10.0 ** (-10 + 2 * k)
+        L, info = torch.linalg.cholesky_ex(H + eye * jitter)
         if int(info) == 0:
+            # Said, since it shifts the marginals (Eq. 2) by up to this much of the mean diagonal.
+            log.warning("Schur complement not positive definite: Cholesky with jitter %.1e (%.0e of the mean "
+                        "diagonal) added", jitter, 10.0 ** (-10 + 2 * k))
             return L
     raise RuntimeError(f"Schur complement is not positive definite (cholesky failed at column {int(info)})")

@@ -6,7 +6,9 @@ metres x ``scale``), ``traj.txt`` (one row-major 4x4 camera-to-world per line, O
 scene folder, then its parent.  Without one, the intrinsics must be given (``dataset.fx, fy, cx, cy``,
 ``image_width``, ``image_height``, ``depth_scale``) or ``dataset.camera: replica_default`` chosen (iMAP's
 Replica renders): a silent default would be wrong for any other camera.  The ground-truth mesh is
-``mesh.ply`` in the scene folder or ``<scene>_mesh.ply`` beside it (NICE-SLAM's naming).
+``mesh.ply`` in the scene folder or ``<scene>_mesh.ply`` beside it (NICE-SLAM's naming).  A
+``novel/`` sub-folder in the same layout, when present, holds views off the camera path
+(``ground_truth.novel_views``).
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ from nerfslam.geometry.camera import Intrinsics
 REPLICA_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
 """The camera of iMAP's Replica renders (``dataset.camera: replica_default``)."""
 _FRAME = re.compile(r"frame(\d+)\.(jpg|png)$")
+NOVEL_FOLDER = "novel"
+"""Sub-folder of views off the camera path, itself in the Replica layout (written by the synthetic
+benchmark; for evaluation only: trackers and mappers never see it)."""
 
 
 @dataclasses.dataclass
@@ -81,8 +86,12 @@ class ReplicaDataset(Sequence):
             raise DataError(f"{root / 'traj.txt'}: {len(poses)} poses for {len(rgb)} frames in {root / 'results'}")
         mesh = next((p for p in (root / "mesh.ply", root.parent / f"{root.name}_mesh.ply") if p.is_file()), None)
         files = FrameFiles(rgb, depth, np.arange(len(rgb)) / config.fps, poses, scale)
+        novel = None
+        if (root / NOVEL_FOLDER / "traj.txt").is_file():  # all of them, at the sequence's resolution
+            novel = ReplicaDataset(dataclasses.replace(config, path=str(root / NOVEL_FOLDER), root="", scene="",
+                                                       start=0, stop=-1, stride=1))
         super().__init__(config, name=root.name, source=root, files=files, intrinsics=intrinsics,
-                         fps=config.fps, mesh_path=mesh)
+                         fps=config.fps, mesh_path=mesh, novel_views=novel)
 
 
 def replica_camera(config: ReplicaConfig, root: Path) -> tuple[Intrinsics, float]:

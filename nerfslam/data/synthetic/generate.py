@@ -1,8 +1,10 @@
 """Writing a synthetic scene to disk in the Replica layout, with its mesh and a description.
 
 The folder holds what :mod:`nerfslam.data.formats.replica` reads (``results/``, ``traj.txt``,
-``cam_params.json``) plus ``mesh.ply`` (the ground-truth mesh, world metres) and ``scene.json`` (what
-it was generated from).  It is written under a temporary name and renamed when complete.
+``cam_params.json``) plus ``mesh.ply`` (the ground-truth mesh, world metres), ``scene.json`` (what
+it was generated from) and ``novel/``: views off the camera path, in the Replica layout themselves,
+that no tracker or mapper sees (the evaluation's ``novel_views`` protocol).  It is written under a
+temporary name and renamed when complete.
 """
 
 from __future__ import annotations
@@ -10,10 +12,12 @@ from __future__ import annotations
 import json
 import logging
 import time
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from nerfslam.atomic import atomic_directory
 from nerfslam.data.formats.replica import write_replica
@@ -24,8 +28,17 @@ from nerfslam.geometry.camera import Intrinsics
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
-"""Bumped whenever the generator changes what it writes, so that caches regenerate."""
+GENERATOR_VERSION = 2
+"""Bumped whenever the generator changes what it writes, so that caches regenerate (2: novel views)."""
+NOVEL_VIEWS = 16
+"""Views off the camera path rendered into ``novel/``."""
+NOVEL_OFFSET_M = (0.2, 0.5)
+"""How far a novel view's camera is moved from its path pose, sideways or up (in its image plane)."""
+NOVEL_TURN_DEG = (10.0, 25.0)
+"""How far it is turned, about a random axis."""
+NOVEL_MIN_DEPTH_M = 0.3
+"""A drawn novel view is kept only if everything it sees is at least this far (it is not inside or
+against furniture) and it sees a surface in every pixel; otherwise it is drawn again."""
 DEPTH_SCALE = 6553.5
 """Depth PNG units per metre (Replica's): 0.15 mm steps up to 10 m."""
 FOCAL_PER_WIDTH = 0.6
@@ -60,9 +73,36 @@ def render_frames(scene: str = "diorama", seed: int = 0, frames: int = 200, widt
     return intrinsics, frames_iter(), built
 
 
+def novel_views(built: Scene, renderer: SceneRenderer, count: int = NOVEL_VIEWS, tries: int = 50) -> list[Frame]:
+    """``count`` views from poses off the camera path: a random path pose moved by
+    :data:`NOVEL_OFFSET_M` in a random direction of its image plane and turned by
+    :data:`NOVEL_TURN_DEG` about a random axis, redrawn (up to ``tries`` times per view) until it sees
+    only surfaces farther than :data:`NOVEL_MIN_DEPTH_M`.  Seeded by the scene's name and seed."""
+    rng = np.random.default_rng([zlib.crc32(built.name.encode()), built.seed, 2])
+    views = []
+    for k in range(count):
+        for _ in range(tries):
+            path_pose = built.trajectory[rng.integers(len(built.trajectory))]
+            angle = rng.uniform(0, 2 * np.pi)
+            offset = rng.uniform(*NOVEL_OFFSET_M) * np.array([np.cos(angle), np.sin(angle), 0.0])  # camera x, y
+            axis = rng.standard_normal(3)
+            turn = Rotation.from_rotvec(np.radians(rng.uniform(*NOVEL_TURN_DEG)) * axis / np.linalg.norm(axis))
+            c2w = path_pose.copy()
+            c2w[:3, 3] = path_pose[:3, 3] + path_pose[:3, :3] @ offset
+            c2w[:3, :3] = path_pose[:3, :3] @ turn.as_matrix()
+            rgb, depth = renderer.render(c2w)
+            if (depth > NOVEL_MIN_DEPTH_M).all():
+                views.append(Frame(index=k, timestamp=0.0, rgb=rgb, depth=depth, c2w=c2w, intrinsics=renderer.intrinsics))
+                break
+        else:
+            raise RuntimeError(f"synthetic scene {built.name}: no clear novel view {k} in {tries} draws")
+    return views
+
+
 def generate_scene(out: Path, scene: str = "diorama", seed: int = 0, frames: int = 200, width: int = 320,
                    height: int = 240, supersample: int = 4) -> Path:
-    """Render scene ``scene`` into the new folder ``out`` (Replica layout + ``mesh.ply`` + ``scene.json``).
+    """Render scene ``scene`` into the new folder ``out`` (Replica layout + ``mesh.ply`` + ``scene.json``
+    + ``novel/``).
 
     Two calls with the same arguments write byte-identical files.  Returns ``out``.
     """
@@ -73,6 +113,8 @@ def generate_scene(out: Path, scene: str = "diorama", seed: int = 0, frames: int
     intrinsics, rendered, built = render_frames(scene, seed, frames, width, height, supersample)
     with atomic_directory(out) as tmp:
         write_replica(tmp, rendered, intrinsics, depth_scale=DEPTH_SCALE)
+        renderer = SceneRenderer(built, intrinsics, supersample)
+        write_replica(tmp / "novel", novel_views(built, renderer), intrinsics, depth_scale=DEPTH_SCALE)
         built.mesh.export(tmp / "mesh.ply", file_type="ply", encoding="binary")
         description = scene_description(scene, seed, frames, width, height, supersample)
         (tmp / "scene.json").write_text(json.dumps(description, indent=2) + "\n")

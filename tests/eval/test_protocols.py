@@ -1,0 +1,109 @@
+"""The evaluator's monocular path, against a case built by hand: a textured wall mapped in a frame
+that is the world moved by a known Sim(3) (scale 0.5), so that every protocol must bring poses into
+the map and depths back to metres to find the map exact."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nerfslam.config.schema import EvalConfig
+from nerfslam.data.types import Frame
+from nerfslam.eval.protocols import Evaluator
+from nerfslam.geometry.align import Sim3
+from nerfslam.geometry.camera import Intrinsics
+from nerfslam.geometry.lie import se3_exp, so3_exp
+from nerfslam.mapping.base import Render
+
+K = Intrinsics(20.0, 20.0, 11.5, 8.5, 24, 18)
+WALL_Z = 3.0
+"""The wall is the world plane z = 3, facing cameras that look along +z."""
+WORLD_TO_MAP = Sim3(0.5, so3_exp(torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)),
+                    torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+
+
+def colour(points: np.ndarray) -> np.ndarray:
+    """The wall's texture at world points ``(..., 3)``: ``(..., 3)`` in [0, 1]."""
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.5 + 0.2 * np.sin(x + y)], -1)
+
+
+def view_of_wall(c2w_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth seen from world pose ``c2w (4, 4)``: rgb ``(H, W, 3)`` and z-depth (metres)."""
+    rays = K.rays(dtype=torch.float64).numpy() @ c2w_world[:3, :3].T  # unit camera z
+    t = (WALL_Z - c2w_world[2, 3]) / rays[..., 2]
+    hits = c2w_world[:3, 3] + t[..., None] * rays
+    return colour(hits).astype(np.float32), t.astype(np.float32)
+
+
+def world_poses(count: int, seed: int) -> np.ndarray:
+    """Cameras 1-2 m in front of the wall, looking at it, moved about and turned a little."""
+    gen = torch.Generator().manual_seed(seed)
+    poses = []
+    for _ in range(count):
+        twist = torch.cat([0.1 * torch.randn(3, generator=gen, dtype=torch.float64),
+                           torch.randn(3, generator=gen, dtype=torch.float64) * torch.tensor([0.4, 0.3, 0.2],
+                                                                                             dtype=torch.float64)])
+        poses.append(se3_exp(twist).numpy())
+    return np.stack(poses)
+
+
+class WallSequence:
+    """The frames of ``poses`` with their ground truth (what the evaluator reads)."""
+
+    def __init__(self, poses: np.ndarray, novel: "WallSequence | None" = None):
+        self.name, self.intrinsics = "wall", K
+        self.ground_truth = type("GT", (), {"poses": poses, "novel_views": novel})()
+
+    def __len__(self) -> int:
+        return len(self.ground_truth.poses)
+
+    def __getitem__(self, i: int) -> Frame:
+        rgb, depth = view_of_wall(self.ground_truth.poses[i])
+        return Frame(i, i / 30.0, rgb, depth, self.ground_truth.poses[i], K)
+
+
+class MapOfWall:
+    """An exact map of the wall, in the map frame: renders the wall moved by WORLD_TO_MAP (map units)."""
+
+    def __init__(self, keyframe_ids: list[int], world: np.ndarray):
+        self.ids = torch.tensor(keyframe_ids)
+        self.poses = WORLD_TO_MAP.apply_poses(torch.from_numpy(world[keyframe_ids])).float()
+
+    def keyframe_poses(self):
+        return self.ids, self.poses
+
+    def render(self, c2w_map: torch.Tensor, intrinsics: Intrinsics) -> Render:
+        to_world = WORLD_TO_MAP.inverse()
+        c2w_world = to_world.apply_poses(c2w_map.double()[None])[0].numpy()
+        rgb, depth_m = view_of_wall(c2w_world)
+        return Render(rgb=torch.from_numpy(rgb), depth=torch.from_numpy(depth_m) * WORLD_TO_MAP.scale)
+
+
+def test_monocular_map_is_scored_exact_on_every_protocol():
+    world = world_poses(20, seed=0)
+    novel = WallSequence(world_poses(3, seed=1))
+    sequence = WallSequence(world, novel)
+    keyframes = [0, 4, 8, 12, 16]
+    evaluator = Evaluator(sequence, EvalConfig(protocols=["train_views", "held_out", "novel_views"], held_out_stride=1))
+    result = evaluator.evaluate(MapOfWall(keyframes, world))
+    assert result["sim3_scale"] == pytest.approx(1 / WORLD_TO_MAP.scale, rel=1e-6)
+    assert result["ate_rmse_cm"] == pytest.approx(0.0, abs=1e-4) and "alignment_error" not in result
+    for protocol, frames in (("train_views", keyframes), ("held_out", [i for i in range(20) if i not in keyframes]),
+                             ("novel_views", [0, 1, 2])):
+        scores = result[protocol]
+        assert scores["frames"] == frames
+        assert scores["depth_l1_cm"] == pytest.approx(0.0, abs=1e-3), protocol  # map units * scale = metres
+        assert scores["depth_coverage"] == 1.0 and scores["psnr"] > 60, protocol
+
+
+def test_a_mirrored_map_is_still_scored_and_says_why_it_was_not_aligned():
+    world = world_poses(20, seed=0)
+    mapper = MapOfWall([0, 4, 8, 12, 16], world)
+    mirrored = mapper.poses.clone()
+    mirrored[:, :3, 3] = 2 * mirrored[:, :3, 3].mean(0) - mirrored[:, :3, 3]  # centres through their mean
+    mapper.poses = mirrored
+    result = Evaluator(WallSequence(world), EvalConfig(protocols=["train_views", "held_out"])).evaluate(mapper)
+    assert "mirrored" in result["alignment_error"] and "camera centres' Sim(3)" in result["alignment_error"]
+    assert math.isfinite(result["held_out"]["psnr"]) and result["ate_rmse_cm"] > 0
