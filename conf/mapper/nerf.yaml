@@ -40,4 +40,6 @@ occupancy_alpha_threshold: 0.01
 min_transmittance: 1.0e-4
 min_sample_weight: 1.0e-4    # lighter samples skip the colour MLP
 render_chunk: 4096
+render_skip_alpha: 1.0e-3     # renders skip cells of a density snapshot below this opacity per sample (0 = off)
+render_grid_resolution: 64
 min_opacity: 0.05

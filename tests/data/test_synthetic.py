@@ -153,3 +153,26 @@ def test_cache_folder_from_environment(tmp_path, monkeypatch):
     monkeypatch.setenv("NERFSLAM_CACHE", str(tmp_path / "env-cache"))
     folder = scene_folder(SyntheticConfig(name="synthetic"))
     assert folder.parent == tmp_path / "env-cache"
+
+
+def test_novel_views_lie_off_the_path_see_only_clear_surfaces_and_load_as_ground_truth(tiny_scene):
+    from nerfslam.data.formats.replica import ReplicaConfig
+    from nerfslam.data.synthetic.generate import NOVEL_MIN_DEPTH_M, NOVEL_OFFSET_M, NOVEL_TURN_DEG, NOVEL_VIEWS
+    from nerfslam.config.registry import build
+
+    sequence = build("dataset", ReplicaConfig(name="replica", path=str(tiny_scene)))
+    novel = sequence.ground_truth.novel_views
+    assert novel is not None and len(novel) == NOVEL_VIEWS and novel.intrinsics == sequence.intrinsics
+    path = sequence.ground_truth.poses
+    for v in range(len(novel)):
+        frame = novel[v]
+        assert (frame.depth > NOVEL_MIN_DEPTH_M).all() and frame.rgb.shape == (*frame.depth.shape, 3)
+        # some path pose is within the drawn offset and turn of it: the one it was drawn from
+        offsets = np.linalg.norm(path[:, :3, 3] - frame.c2w[:3, 3], axis=1)
+        turns = np.degrees(np.arccos(np.clip((np.trace(path[:, :3, :3].transpose(0, 2, 1) @ frame.c2w[:3, :3],
+                                                       axis1=1, axis2=2) - 1) / 2, -1, 1)))
+        drawn = (offsets >= NOVEL_OFFSET_M[0] - 1e-6) & (offsets <= NOVEL_OFFSET_M[1] + 1e-6) & \
+                (turns >= NOVEL_TURN_DEG[0] - 1e-3) & (turns <= NOVEL_TURN_DEG[1] + 1e-3)
+        assert drawn.any(), v
+    # a tracker reading the sequence never meets them: frames are the path's only
+    assert len(sequence) == len(path)

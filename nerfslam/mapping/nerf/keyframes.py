@@ -123,6 +123,13 @@ class KeyframeStore:
             self._variances[slots] = packet.depth_variances.to(self.device, torch.float32)
         return slots[new_mask], moved
 
+    def restore_poses(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> None:
+        """Hold the keyframes ``frame_ids (K,)`` with prior ``poses (K, 4, 4)`` and no images (a map
+        loaded from a checkpoint: it renders and reports its keyframe poses, it does not train)."""
+        self.slots = {int(i): k for k, i in enumerate(frame_ids)}
+        self._ids = frame_ids.to(torch.int64).clone()
+        self._poses = poses.to(self.device, torch.float32).clone()
+
     def sample(self, count: int, generator: torch.Generator | None = None) -> PixelBatch:
         """``count`` pixels drawn uniformly (with replacement) over all pixels of all keyframes."""
         k, (h, w) = len(self), self._depths.shape[1:]

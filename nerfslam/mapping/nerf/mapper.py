@@ -27,7 +27,7 @@ from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.mlp import row_bucket
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
-from nerfslam.mapping.nerf.occupancy import OccupancyGrid, PackedSamples, terminate_early
+from nerfslam.mapping.nerf.occupancy import OccupancyGrid, PackedSamples, cell_indices, density_snapshot, terminate_early
 from nerfslam.mapping.nerf.pose_refinement import PoseCorrections
 from nerfslam.mapping.nerf.rendering import (
     RayRender,
@@ -140,6 +140,13 @@ class NeRFMapperConfig(ComponentConfig):
     """Early termination: marching samples behind a transmittance below this are dropped."""
     render_chunk: int = 4096
     """Rays per chunk when rendering whole images."""
+    render_skip_alpha: float = 1e-3
+    """Whole-image renders (evaluation, not training) skip the samples in cells of a
+    ``render_grid_resolution^3`` snapshot of the field whose density gives less than this opacity over
+    one stratified sample interval (box diagonal / ``samples_per_ray``, so the same in any map units);
+    0 evaluates every sample.  The snapshot is taken once per mapper iteration."""
+    render_grid_resolution: int = 64
+    """Cells per axis of that snapshot."""
     min_opacity: float = 0.05
     """Rendered depth is NaN where the accumulated opacity is below this."""
 
@@ -216,6 +223,7 @@ class NeRFMapper:
         self.occupancy: OccupancyGrid | None = None
         self.iteration = 0
         self.skipped_steps = 0
+        self._render_grid: tuple[int, torch.Tensor] | None = None  # (iteration, occupied cells)
         self._bounds = None if bounds is None else pad_bounds(bounds, config.bounds_padding)
         if self._bounds is not None:
             self._build_field(self._bounds)
@@ -370,6 +378,26 @@ class NeRFMapper:
         torch.save(checkpoint, tmp)
         tmp.replace(run_dir / "nerf_mapper.ckpt")
 
+    @classmethod
+    def load(cls, path: Path, device: torch.device | str | None = None) -> "NeRFMapper":
+        """The map a :meth:`save` wrote (``nerf_mapper.ckpt``, or the run folder holding it), ready to
+        render and to report its keyframe poses; it holds no keyframe images, so it does not train."""
+        path = Path(path)
+        path = path / "nerf_mapper.ckpt" if path.is_dir() else path
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        mapper = cls(NeRFMapperConfig(**checkpoint["config"]), device=device)
+        mapper._bounds = np.asarray(checkpoint["bounds"])
+        mapper._build_field(mapper._bounds)
+        mapper.field.load_state_dict({k: v.float() for k, v in checkpoint["field"].items()})
+        if mapper.occupancy is not None and checkpoint["occupancy"] is not None:
+            mapper.occupancy.load_state_dict(checkpoint["occupancy"])
+        mapper.iteration = checkpoint["iteration"]
+        mapper.keyframes.restore_poses(checkpoint["frame_ids"], checkpoint["prior_poses"])
+        mapper.poses.grow(len(checkpoint["frame_ids"]))
+        with torch.no_grad():
+            mapper.poses.twists.copy_(checkpoint["pose_twists"].to(mapper.device))
+        return mapper
+
     # -- internals ----------------------------------------------------------------------------------
     def _refined_poses(self, grad: bool) -> torch.Tensor:
         """Keyframe poses ``(K, 4, 4)`` with their corrections (differentiable when ``grad``)."""
@@ -411,11 +439,29 @@ class NeRFMapper:
                 t, deltas = stratified_samples(near, far, c.samples_per_ray, jitter, self.generator)
         num_rays, num_samples = t.shape
         points = origins[:, None, :] + t[..., None] * directions[:, None, :]
-        sigmas, geo = self.field.density_and_features(points.reshape(-1, 3))
+        sigmas, geo = self._density_and_features(points.reshape(-1, 3), skip_empty=not train)
         weights = render_weights(sigmas.view(num_rays, num_samples), deltas)
         rays = torch.arange(num_rays, device=self.device).repeat_interleave(num_samples)
         rgbs = self._colours(geo, directions, weights.reshape(-1), rays)
         return composite(weights, rgbs.view(num_rays, num_samples, 3), t), float(num_samples)
+
+    def _density_and_features(self, points: torch.Tensor, skip_empty: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """The field's density ``(N,)`` and features ``(N, G)`` at ``points (N, 3)``; with
+        ``skip_empty`` and ``render_skip_alpha`` set, density 0 and features 0 in the cells the render
+        snapshot finds empty, without evaluating the field there."""
+        c = self.config
+        if not skip_empty or c.render_skip_alpha <= 0:
+            return self.field.density_and_features(points)
+        if self._render_grid is None or self._render_grid[0] != self.iteration:
+            interval = float((self.field.bounds[1] - self.field.bounds[0]).norm()) / c.samples_per_ray
+            threshold = -math.log1p(-c.render_skip_alpha) / interval  # 1 - exp(-sigma * interval) = alpha
+            occupied = density_snapshot(self.field.density, self.field.bounds, c.render_grid_resolution, threshold,
+                                        seed=self.seed)
+            self._render_grid = (self.iteration, occupied)
+        keep = torch.nonzero(self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)])[:, 0]
+        sigma, geo = self.field.density_and_features(points[keep])
+        sigmas = sigma.new_zeros(points.shape[0]).index_copy_(0, keep, sigma)
+        return sigmas, geo.new_zeros(points.shape[0], geo.shape[1]).index_copy_(0, keep, geo)
 
     def _colours(self, geo: torch.Tensor, directions: torch.Tensor, weights: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
         """Colour ``(N, 3)`` of the samples with geometric features ``geo (N, G)``, rendering

@@ -36,6 +36,34 @@ class PackedSamples:
         return PackedSamples(self.ray_indices[keep], self.t[keep], self.deltas[keep], self.num_rays)
 
 
+def cell_indices(points: torch.Tensor, bounds: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Flat indices ``(N,)`` (x-major) of the cells of a ``resolution^3`` grid over ``bounds (2, 3)``
+    that hold world ``points (N, 3)`` (clamped into the grid)."""
+    unit = (points - bounds[0]) / (bounds[1] - bounds[0])
+    ijk = (unit * resolution).long().clamp(0, resolution - 1)
+    return (ijk[:, 0] * resolution + ijk[:, 1]) * resolution + ijk[:, 2]
+
+
+@torch.no_grad()
+def density_snapshot(density_fn: Callable[[torch.Tensor], torch.Tensor], bounds: torch.Tensor, resolution: int,
+                     threshold: float, points_per_cell: int = 4, seed: int = 0) -> torch.Tensor:
+    """Which cells of a ``resolution^3`` grid over ``bounds`` may hold density above ``threshold``:
+    ``(resolution^3,)`` bool, from the largest density of ``points_per_cell`` random points per cell,
+    widened by one cell on every side (a surface between the points of a cell shows in its
+    neighbours' points).  ``density_fn`` maps world points ``(N, 3)`` to densities ``(N,)``."""
+    r = resolution
+    device = bounds.device
+    cells = torch.arange(r**3, device=device)
+    ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], dim=-1).float()
+    generator = torch.Generator(device).manual_seed(seed)
+    largest = torch.zeros(r**3, device=device)
+    for _ in range(points_per_cell):
+        points = bounds[0] + (ijk + torch.rand(ijk.shape, device=device, generator=generator)) / r * (bounds[1] - bounds[0])
+        largest = torch.maximum(largest, torch.cat([density_fn(chunk).float() for chunk in points.split(65536)]))
+    occupied = (largest > threshold).float().view(1, 1, r, r, r)
+    return torch.nn.functional.max_pool3d(occupied, 3, stride=1, padding=1).view(-1) > 0
+
+
 class OccupancyGrid(nn.Module):
     """Which cells of a ``resolution^3`` grid over ``bounds`` may hold matter.
 
@@ -73,9 +101,7 @@ class OccupancyGrid(nn.Module):
 
     def _cells(self, points: torch.Tensor) -> torch.Tensor:
         """Flat cell indices ``(N,)`` of world ``points (N, 3)`` (clamped into the grid)."""
-        unit = (points - self.bounds[0]) / (self.bounds[1] - self.bounds[0])
-        ijk = (unit * self.resolution).long().clamp(0, self.resolution - 1)
-        return (ijk[:, 0] * self.resolution + ijk[:, 1]) * self.resolution + ijk[:, 2]
+        return cell_indices(points, self.bounds, self.resolution)
 
     @torch.no_grad()
     def update(self, step: int, density_fn: Callable[[torch.Tensor], torch.Tensor], generator=None) -> bool:

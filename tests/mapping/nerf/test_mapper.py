@@ -208,3 +208,25 @@ def test_row_bucket_rounds_up_to_a_few_sizes_per_octave():
     assert all(n <= b <= max(n + 256, n * (1 + 1 / ROW_BUCKETS_PER_OCTAVE))
                for n, b in zip(range(1, 200_000, 7), sizes))
     assert len(set(sizes)) < 16 * 10 + 16  # ~16 per octave over ~10 octaves, not one per count
+
+
+def test_renders_skip_empty_cells_and_change_the_image_by_less_than_their_opacity(room):
+    mapper = _mapper(room, depth_loss="raw")
+    mapper.add_packet(room_packet(room, range(0, 8, 2)))
+    for _ in range(60):
+        mapper.step()
+    pose = torch.from_numpy(room.poses[3]).float()
+    mapper.config.render_skip_alpha = 0.0
+    exact = mapper.render(pose, room.intrinsics)
+    mapper.config.render_skip_alpha = 1e-3
+    mapper.render(pose, room.intrinsics)  # takes the density snapshot of this iteration
+    evaluated = []
+    density_and_features = mapper.field.density_and_features
+    mapper.field.density_and_features = lambda points: evaluated.append(len(points)) or density_and_features(points)
+    skipping = mapper.render(pose, room.intrinsics)
+    all_samples = room.intrinsics.width * room.intrinsics.height * TINY["samples_per_ray"]
+    assert sum(evaluated) < 0.8 * all_samples  # the walls' room is mostly empty after 60 steps
+    # each skipped sample had an opacity below 1e-3: a pixel moves by less than samples x 1e-3
+    assert (skipping.rgb - exact.rgb).abs().max() < TINY["samples_per_ray"] * 1e-3
+    assert (skipping.rgb - exact.rgb).abs().mean() < 1e-3
+    assert torch.nanmedian((skipping.depth - exact.depth).abs()) < 1e-3
