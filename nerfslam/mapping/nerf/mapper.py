@@ -458,23 +458,17 @@ class NeRFMapper:
             occupied = density_snapshot(self.field.density, self.field.bounds, c.render_grid_resolution, threshold,
                                         seed=self.seed)
             self._render_grid = (self.iteration, occupied)
-        keep = torch.nonzero(self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)])[:, 0]
-        sigma, geo = self.field.density_and_features(points[keep])
-        sigmas = sigma.new_zeros(points.shape[0]).index_copy_(0, keep, sigma)
-        return sigmas, geo.new_zeros(points.shape[0], geo.shape[1]).index_copy_(0, keep, geo)
+        keep, rows = bucketed_rows(self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)])
+        sigma, geo = self.field.density_and_features(points[rows])
+        sigmas = sigma.new_zeros(points.shape[0]).index_copy_(0, keep, sigma[: keep.numel()])
+        return sigmas, geo.new_zeros(points.shape[0], geo.shape[1]).index_copy_(0, keep, geo[: keep.numel()])
 
     def _colours(self, geo: torch.Tensor, directions: torch.Tensor, weights: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
         """Colour ``(N, 3)`` of the samples with geometric features ``geo (N, G)``, rendering
         ``weights (N,)``, on ``rays (N,)`` with ``directions (R, 3)``; those weighing less than
         ``min_sample_weight`` get 0 without running the colour MLP."""
         view = torch.nn.functional.normalize(directions, dim=-1)
-        keep = weights.detach() >= self.config.min_sample_weight
-        active = torch.nonzero(keep)[:, 0]
-        # The MLP runs on a bucketed row count, padded with inactive rows whose colours are dropped:
-        # every new row count costs oneDNN a cached primitive, and hundreds of them grew the
-        # process by gigabytes over a run (see nerfslam.mapping.nerf.mlp.row_bucket).
-        padding = min(row_bucket(active.numel()), geo.shape[0]) - active.numel()
-        rows = torch.cat([active, torch.nonzero(~keep)[:padding, 0]]) if padding > 0 else active
+        active, rows = bucketed_rows(weights.detach() >= self.config.min_sample_weight)
         colours = self.field.colour(take_rows(geo, rows), view, rays[rows])[: active.numel()]
         return colours.new_zeros(geo.shape[0], 3).index_copy(0, active, colours)
 
@@ -501,6 +495,16 @@ class _TakeRows(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         (index,) = ctx.saved_tensors
         return grad.new_zeros((ctx.rows, *grad.shape[1:])).index_copy_(0, index, grad), None
+
+
+def bucketed_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rows where ``mask (N,)`` holds, ``(M,)``, and those rows followed by as many others as
+    make their count a :func:`~nerfslam.mapping.nerf.mlp.row_bucket` (at most ``N``): what to feed the
+    MLPs, whose outputs past the first ``M`` are dropped.  Every new row count costs oneDNN a cached
+    primitive, and hundreds of them grew a run by gigabytes."""
+    active = torch.nonzero(mask)[:, 0]
+    padding = min(row_bucket(active.numel()), mask.numel()) - active.numel()
+    return active, (torch.cat([active, torch.nonzero(~mask)[:padding, 0]]) if padding > 0 else active)
 
 
 def take_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -230,3 +230,16 @@ def test_renders_skip_empty_cells_and_change_the_image_by_less_than_their_opacit
     assert (skipping.rgb - exact.rgb).abs().max() < TINY["samples_per_ray"] * 1e-3
     assert (skipping.rgb - exact.rgb).abs().mean() < 1e-3
     assert torch.nanmedian((skipping.depth - exact.depth).abs()) < 1e-3
+
+
+def test_bucketed_rows_are_the_mask_then_distinct_padding_to_a_bucket():
+    from nerfslam.mapping.nerf.mapper import bucketed_rows
+    from nerfslam.mapping.nerf.mlp import row_bucket
+
+    mask = torch.rand(10_000, generator=torch.Generator().manual_seed(0)) < 0.37
+    active, rows = bucketed_rows(mask)
+    assert torch.equal(active, torch.nonzero(mask)[:, 0])
+    assert torch.equal(rows[: active.numel()], active) and rows.numel() == row_bucket(active.numel())
+    assert rows.unique().numel() == rows.numel() and not mask[rows[active.numel():]].any()
+    full = torch.ones(300, dtype=torch.bool)
+    assert bucketed_rows(full)[1].numel() == 300  # never more rows than there are
