@@ -101,6 +101,15 @@ def test_truncated_image(scene_copy):
         sequence[3]
 
 
+def test_novel_views_of_another_camera_are_refused(scene_copy):
+    params = scene_copy / "novel" / "cam_params.json"
+    camera = json.loads(params.read_text())
+    camera["camera"]["fx"] *= 2
+    params.write_text(json.dumps(camera))
+    with pytest.raises(DataError, match=r"novel: novel views are Intrinsics\(fx=76.8"):
+        replica(scene_copy)
+
+
 def test_rgb_and_depth_of_different_sizes(scene_copy):
     from PIL import Image
 
@@ -111,9 +120,10 @@ def test_rgb_and_depth_of_different_sizes(scene_copy):
 
 
 def test_image_of_another_size_than_the_intrinsics(scene_copy):
-    camera = json.loads((scene_copy / "cam_params.json").read_text())
-    camera["camera"]["w"] = 80
-    (scene_copy / "cam_params.json").write_text(json.dumps(camera))
+    for params in (scene_copy / "cam_params.json", scene_copy / "novel" / "cam_params.json"):
+        camera = json.loads(params.read_text())
+        camera["camera"]["w"] = 80
+        params.write_text(json.dumps(camera))
     with pytest.raises(DataError, match=r"frame000000.png: frame 0: image is 64x48, but the sequence's intrinsics are for 80x48"):
         replica(scene_copy)[0]
 
