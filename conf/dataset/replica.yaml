@@ -11,3 +11,10 @@ height: 0
 camera: cam_params      # no cam_params.json: give fx, fy, cx, cy (+ image_width, image_height, depth_scale) or use replica_default
 root: ""                # or: a folder of scene folders (NICE-SLAM's Datasets/Replica) ...
 scene: ""               # ... and the scene under it (room0, office0, ...); then path is not used
+fx: 0.0                 # explicit intrinsics of the files (pixels), all four or none, replace cam_params.json
+fy: 0.0
+cx: 0.0
+cy: 0.0
+image_width: 1200        # size of the files, with explicit intrinsics
+image_height: 680
+depth_scale: 6553.5      # depth PNG units per metre, with explicit intrinsics

@@ -11,3 +11,5 @@ cache_dir: ""           # "" = $NERFSLAM_CACHE or ~/.cache/nerfslam/synthetic
 start: 0
 stop: -1
 stride: 1
+path: ""                # "" = a folder under cache_dir named after the scene
+fps: 30.0

@@ -8,3 +8,4 @@ stop: -1
 stride: 1
 width: 0
 height: 0
+depth_scale: 0.0        # metres per depth PNG unit without integer_depth_scale (0 = millimetres)

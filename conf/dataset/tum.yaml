@@ -11,3 +11,10 @@ stop: -1
 stride: 1
 width: 0
 height: 0
+fx: 0.0                 # explicit intrinsics of the files (pixels), all four or none, replace the camera preset
+fy: 0.0
+cx: 0.0
+cy: 0.0
+image_width: 640        # size of the files, with explicit intrinsics
+image_height: 480
+fps: 30.0

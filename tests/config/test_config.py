@@ -1,6 +1,7 @@
 """Loading, inheritance, overrides and validation of experiment YAML."""
 
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -120,3 +121,27 @@ def test_plugins_must_import(tmp_path):
     exp = write(tmp_path / "e.yaml", TOY + "plugins: [no_such_module_here]\n")
     with pytest.raises(ConfigError, match="plugins: cannot import 'no_such_module_here'"):
         load_experiment(exp)
+
+
+COMPONENT_FILES = sorted((Path(__file__).parents[2] / "conf").glob("*/*.yaml"))
+
+
+@pytest.mark.parametrize("path", COMPONENT_FILES, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_component_file_mirrors_its_dataclass_defaults(path):
+    """Every conf/<group>/<name>.yaml names every field of its config dataclass, at its default: it is
+    the documentation of the defaults, so it may neither omit a key nor say another value."""
+    import dataclasses
+
+    import yaml
+
+    from nerfslam.config.registry import lookup
+    from nerfslam.config.validate import build_dataclass
+
+    load_experiment(Path(__file__).parents[2] / "conf" / "smoke.yaml")  # registers the built-in components
+    written = yaml.safe_load(path.read_text())
+    config_cls = lookup(path.parent.name, written["name"]).config_cls
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+    assert set(written) == fields, f"missing {sorted(fields - set(written))}, unknown {sorted(set(written) - fields)}"
+    data, origins = read_tree(path)
+    built = build_dataclass(config_cls, data, f"{path.parent.name}.", origins)
+    assert dataclasses.replace(built, name="") == dataclasses.replace(config_cls(), name="")

@@ -18,6 +18,7 @@ from nerfslam.config.registry import register
 from nerfslam.atomic import file_lock
 from nerfslam.data.errors import DataError
 from nerfslam.data.formats.replica import ReplicaConfig, ReplicaDataset
+from nerfslam.data.sequence import DatasetConfig
 from nerfslam.data.synthetic.generate import GENERATOR_VERSION, generate_scene, read_description, scene_description
 from nerfslam.data.synthetic.scenes import FPS, SCENES
 
@@ -31,8 +32,8 @@ def default_cache_dir() -> Path:
 
 
 @dataclasses.dataclass
-class SyntheticConfig(ReplicaConfig):
-    """A generated scene of the synthetic benchmark."""
+class SyntheticConfig(DatasetConfig):
+    """A generated scene of the synthetic benchmark (its camera is its own: no intrinsics to give)."""
 
     scene: str = "diorama"
     """Scene name (diorama, office, lounge, studio, library, kitchen, gallery, attic, workshop, bedroom)."""
@@ -92,8 +93,6 @@ class SyntheticDataset(ReplicaDataset):
     rendered resolution."""
 
     def __init__(self, config: SyntheticConfig, **_: object) -> None:
-        if config.root:
-            raise ConfigError("dataset.root: the synthetic dataset does not use it (dataset.cache_dir or dataset.path say where scenes go)")
         folder = ensure_scene(config)
         replica = ReplicaConfig(name="replica", path=str(folder), start=config.start, stop=config.stop,
                                 stride=config.stride, fps=config.fps)
