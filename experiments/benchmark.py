@@ -25,6 +25,7 @@ from typing import Callable
 
 import torch
 
+from nerfslam.eval.protocols import PROTOCOLS
 from nerfslam.mapping.nerf import hashgrid_fused
 from nerfslam.mapping.nerf.hashgrid import HashGrid
 
@@ -331,10 +332,41 @@ def bench_tracking(args: argparse.Namespace) -> dict:
             "target": {"frames_per_s_min": 5, "met": fps >= 5}}
 
 
+def bench_evaluation(args: argparse.Namespace) -> dict:
+    """A final evaluation of a finished NeRF run (``--checkpoint RUN_DIR``, its ``config.yaml``
+    re-read) timed with and without the renders' empty-space skip, and how far the metrics move
+    between the two (the skip must stay within rendering noise: 0.1 dB, 1 % of Depth L1)."""
+    from pathlib import Path
+
+    from nerfslam.config.registry import build
+    from nerfslam.config.sweep import load_experiment
+    from nerfslam.eval.protocols import Evaluator
+    from nerfslam.mapping.nerf.mapper import NeRFMapper
+
+    if args.checkpoint is None:
+        return {"skipped": "give --checkpoint RUN_DIR (a NeRF run folder with nerf_mapper.ckpt)"}
+    run_dir = Path(args.checkpoint)
+    config = load_experiment(run_dir / "config.yaml").runs[0].config
+    evaluator = Evaluator(build("dataset", config.dataset), config.eval, "cpu")
+    mapper = NeRFMapper.load(run_dir)
+    result: dict = {"run": str(run_dir), "render_skip_alpha": mapper.config.render_skip_alpha}
+    for name, alpha in (("every_sample", 0.0), ("skip_empty", mapper.config.render_skip_alpha)):
+        mapper.config.render_skip_alpha = alpha
+        start = time.perf_counter()
+        metrics = evaluator.evaluate(mapper, final=True)
+        result[name] = {"seconds": round(time.perf_counter() - start, 2),
+                        **{p: {k: metrics[p][k] for k in ("psnr", "depth_l1_cm")} for p in PROTOCOLS if p in metrics}}
+    result["change"] = {p: {"psnr_db": result["skip_empty"][p]["psnr"] - result["every_sample"][p]["psnr"],
+                            "depth_l1_relative": result["skip_empty"][p]["depth_l1_cm"] / result["every_sample"][p]["depth_l1_cm"] - 1}
+                        for p in PROTOCOLS if p in result["every_sample"]}
+    return result
+
+
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "hashgrid": bench_hashgrid,
     "mapper": bench_mapper,
     "tracking": bench_tracking,
+    "evaluation": bench_evaluation,
 }
 """Section name -> benchmark; each returns a JSON-serialisable dict."""
 
@@ -350,6 +382,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--mapper-rays", type=int, default=4096, help="rays per mapper step")
     parser.add_argument("--mapper-samples", type=int, default=48, help="stratified samples per ray")
     parser.add_argument("--tracking-frames", type=int, default=200, help="synthetic frames the tracker runs on")
+    parser.add_argument("--checkpoint", help="evaluation: a finished NeRF run folder (nerf_mapper.ckpt, config.yaml)")
     return parser.parse_args(argv)
 
 

@@ -203,8 +203,8 @@ def collect_runs(exp_dir: Path) -> Sweep:
     runs, failed, unfinished = [], [], []
     folders = sorted(p for p in runs_dir.iterdir() if p.is_dir())
     # An attempt in progress (or killed) with no folder of its own yet: ".<run_id>.partial".
-    unfinished += [p.name[1:].removesuffix(".partial") for p in folders if p.name.startswith(".")
-                   and p.name.endswith(".partial") and not (runs_dir / p.name[1:].removesuffix(".partial")).exists()]
+    attempts = {p.name[1:].removesuffix(".partial") for p in folders if p.name.startswith(".") and p.name.endswith(".partial")}
+    unfinished += sorted(attempts - {p.name for p in folders})
     for run_dir in (p for p in folders if not p.name.startswith(".")):
         results_path, error_path = run_dir / "results.json", run_dir / "error.txt"
         data = _read_results(results_path) if results_path.is_file() else None

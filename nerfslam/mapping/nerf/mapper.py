@@ -24,9 +24,9 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.mapping.base import Render
 from nerfslam.mapping.nerf.field import RadianceField
-from nerfslam.mapping.nerf.mlp import row_bucket
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
+from nerfslam.mapping.nerf.mlp import row_bucket
 from nerfslam.mapping.nerf.occupancy import OccupancyGrid, PackedSamples, cell_indices, density_snapshot, terminate_early
 from nerfslam.mapping.nerf.pose_refinement import PoseCorrections
 from nerfslam.mapping.nerf.rendering import (
@@ -223,7 +223,7 @@ class NeRFMapper:
         self.occupancy: OccupancyGrid | None = None
         self.iteration = 0
         self.skipped_steps = 0
-        self._render_grid: tuple[int, torch.Tensor] | None = None  # (iteration, occupied cells)
+        self._render_grid: tuple[int, torch.Tensor | None] | None = None  # (iteration, occupied cells or None: all)
         self._bounds = None if bounds is None else pad_bounds(bounds, config.bounds_padding)
         if self._bounds is not None:
             self._build_field(self._bounds)
@@ -457,7 +457,11 @@ class NeRFMapper:
             threshold = -math.log1p(-c.render_skip_alpha) / interval  # 1 - exp(-sigma * interval) = alpha
             occupied = density_snapshot(self.field.density, self.field.bounds, c.render_grid_resolution, threshold,
                                         seed=self.seed)
-            self._render_grid = (self.iteration, occupied)
+            # A map dense everywhere (no depth supervision, or a box the keyframes fill) has nothing to
+            # skip: the lookups would only cost (+19 % on a dense BA map's final evaluation).
+            self._render_grid = (self.iteration, None if bool(occupied.all()) else occupied)
+        if self._render_grid[1] is None:
+            return self.field.density_and_features(points)
         keep, rows = bucketed_rows(self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)])
         sigma, geo = self.field.density_and_features(points[rows])
         sigmas = sigma.new_zeros(points.shape[0]).index_copy_(0, keep, sigma[: keep.numel()])

@@ -44,6 +44,17 @@ def cell_indices(points: torch.Tensor, bounds: torch.Tensor, resolution: int) ->
     return (ijk[:, 0] * resolution + ijk[:, 1]) * resolution + ijk[:, 2]
 
 
+def densities_in_cells(density_fn: Callable[[torch.Tensor], torch.Tensor], cells: torch.Tensor, bounds: torch.Tensor,
+                       resolution: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Densities ``(C,)`` (float32) at one random point in each of the flat ``cells (C,)`` of a
+    ``resolution^3`` grid over ``bounds (2, 3)``, evaluated in chunks."""
+    r = resolution
+    ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], dim=-1).float()
+    jitter = torch.rand(ijk.shape, device=cells.device, generator=generator)
+    points = bounds[0] + (ijk + jitter) / r * (bounds[1] - bounds[0])
+    return torch.cat([density_fn(chunk).float() for chunk in points.split(65536)])
+
+
 @torch.no_grad()
 def density_snapshot(density_fn: Callable[[torch.Tensor], torch.Tensor], bounds: torch.Tensor, resolution: int,
                      threshold: float, points_per_cell: int = 4, seed: int = 0) -> torch.Tensor:
@@ -52,14 +63,10 @@ def density_snapshot(density_fn: Callable[[torch.Tensor], torch.Tensor], bounds:
     widened by one cell on every side (a surface between the points of a cell shows in its
     neighbours' points).  ``density_fn`` maps world points ``(N, 3)`` to densities ``(N,)``."""
     r = resolution
-    device = bounds.device
-    cells = torch.arange(r**3, device=device)
-    ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], dim=-1).float()
-    generator = torch.Generator(device).manual_seed(seed)
-    largest = torch.zeros(r**3, device=device)
-    for _ in range(points_per_cell):
-        points = bounds[0] + (ijk + torch.rand(ijk.shape, device=device, generator=generator)) / r * (bounds[1] - bounds[0])
-        largest = torch.maximum(largest, torch.cat([density_fn(chunk).float() for chunk in points.split(65536)]))
+    cells = torch.arange(r**3, device=bounds.device)
+    generator = torch.Generator(bounds.device).manual_seed(seed)
+    largest = torch.stack([densities_in_cells(density_fn, cells, bounds, r, generator)
+                           for _ in range(points_per_cell)]).amax(dim=0)
     occupied = (largest > threshold).float().view(1, 1, r, r, r)
     return torch.nn.functional.max_pool3d(occupied, 3, stride=1, padding=1).view(-1) > 0
 
@@ -119,11 +126,7 @@ class OccupancyGrid(nn.Module):
             random = torch.randint(n, (n // 4,), device=device, generator=generator)
             pick = torch.randint(max(occupied.numel(), 1), (occupied.numel() // 4,), device=device, generator=generator)
             cells = torch.cat([random, occupied[pick]])
-        r = self.resolution
-        ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], dim=-1).float()
-        jitter = torch.rand(ijk.shape, device=device, generator=generator)
-        points = self.bounds[0] + (ijk + jitter) / r * (self.bounds[1] - self.bounds[0])
-        new = torch.cat([density_fn(chunk).float() for chunk in points.split(65536)])
+        new = densities_in_cells(density_fn, cells, self.bounds, self.resolution, generator)
         flat = self.density.view(-1)
         flat[cells] = torch.maximum(flat[cells] * self.decay, new)
         if step < self.warmup_steps:
