@@ -21,3 +21,5 @@ eval:
   protocols: [train_views, held_out, novel_views]   # novel_views where the dataset has them (synthetic)
   held_out_stride: 5
   schedule_views: 4
+  mesh_metrics: true        # mesh the map at the end and score it against the dataset's mesh, when it has one
+  mesh_resolution: 256

@@ -6,6 +6,8 @@
 Options and overrides may come in any order.  Errors (bad config, bad data, an unusable --out) are
 one line on stderr and exit code 2; Ctrl-C ends a sweep with exit code 130, and a rerun resumes it.
     nerfslam-exp report results/ablation_depth
+    nerfslam-exp export RUN_DIR [--resolution N] [--out FILE]
+    nerfslam-exp show RUN_DIR [--resolution N] [--out DIR]
     nerfslam-exp data synth --scene diorama --out DIR
     nerfslam-exp data preview DIR --format replica
 """
@@ -19,7 +21,7 @@ from pathlib import Path
 from nerfslam.config.errors import ConfigError
 from nerfslam.engine.out_folder import OutputFolderError
 
-SUBCOMMANDS = ("run", "report", "data")
+SUBCOMMANDS = ("run", "report", "export", "show", "data")
 DEFAULT_OUT = Path("runs")
 """Parent of the default experiment folder: ``runs/<experiment name>``, never the committed results/."""
 
@@ -111,6 +113,56 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_folder(text: str) -> Path:
+    path = Path(text)
+    if not (path / "config.yaml").is_file():
+        raise argparse.ArgumentTypeError(f"{path}: no config.yaml here; expected a run folder, e.g. runs/X/runs/<run_id>")
+    return path
+
+
+def _add_export(subparsers) -> None:
+    p = subparsers.add_parser(
+        "export", help="write a finished run's map as a coloured mesh (PLY) in the world frame",
+        description="Mesh the run's map (the NeRF: its keyframe renders fused into a TSDF; the fusion mappers: "
+                    "their mesh.ply), move it by the run's Sim(3) into the world frame when the data has ground-truth "
+                    "poses (metres; else the map frame), drop the faces no keyframe saw, and write FILE with a "
+                    "sidecar FILE.json saying the frame and units.",
+    )
+    p.add_argument("run_dir", type=_run_folder, metavar="RUN_DIR", help="a finished run's folder")
+    p.add_argument("--resolution", type=_positive_int, default=256,
+                   help="voxels along the scene box's longest side for a NeRF (default 256)")
+    p.add_argument("--out", type=Path, help="the PLY to write (default RUN_DIR/mesh_world.ply)")
+    p.set_defaults(func=_cmd_export)
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from nerfslam.mesh.export import export_run
+
+    print(f"wrote {export_run(args.run_dir, args.resolution, args.out)}")
+    return 0
+
+
+def _add_show(subparsers) -> None:
+    p = subparsers.add_parser(
+        "show", help="write a 3D view of a finished run (interactive HTML, and a PNG)",
+        description="Write view.html (opens in a browser, no server) and view.png: the run's mesh (exported first "
+                    "when RUN_DIR/mesh_world.ply is missing), its keyframe cameras, and the estimated and "
+                    "ground-truth trajectories.",
+    )
+    p.add_argument("run_dir", type=_run_folder, metavar="RUN_DIR", help="a finished run's folder")
+    p.add_argument("--resolution", type=_positive_int, help="re-export the mesh at this resolution first")
+    p.add_argument("--out", type=Path, help="folder for view.html and view.png (default RUN_DIR)")
+    p.set_defaults(func=_cmd_show)
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from nerfslam.mesh.view import show_run
+
+    for path in show_run(args.run_dir, args.out, args.resolution):
+        print(f"wrote {path}")
+    return 0
+
+
 def _add_data(subparsers) -> None:
     p = subparsers.add_parser("data", help="generate synthetic scenes, preview datasets",
                               description="Work with datasets: generate a synthetic scene, preview a folder.")
@@ -127,9 +179,11 @@ def parser() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
         description="Run NeRF-SLAM experiments from YAML: tracker -> covariances -> mapper, sweeps, tables and plots. "
                     "`nerfslam-exp CONFIG ...` is short for `nerfslam-exp run CONFIG ...`.",
     )
-    subparsers = p.add_subparsers(dest="command", required=True, metavar="{run,report,data}")
+    subparsers = p.add_subparsers(dest="command", required=True, metavar="{run,report,export,show,data}")
     run_parser = _add_run(subparsers)
     _add_report(subparsers)
+    _add_export(subparsers)
+    _add_show(subparsers)
     _add_data(subparsers)
     p.epilog = f"The run subcommand (the default; `nerfslam-exp run --help`):\n\n{run_parser.format_help()}"
     return p, run_parser

@@ -1,7 +1,7 @@
 """A tiny finished sweep with every artefact the figures and the notebook read (shared by
 tests/viz/test_figures.py and tests/test_notebook.py): a 24-frame 64x48 synthetic scene, oracle
 poses with noisy depth, TSDF-Fusion and sigma-Fusion on a 48-voxel grid, snapshots after 0 s of
-mapping and at the end, the tracker's last window saved."""
+mapping and at the end, the tracker's last window and the mesh saved."""
 
 from pathlib import Path
 
@@ -19,7 +19,7 @@ tracker: {{name: oracle, poses: gt, depth: noisy}}
 mapper: {{name: tsdf, voxels: 48}}
 trainer: {{max_steps: 10, max_time_s: 0, frames_per_step: 0, eval_every_s: 0, eval_every_steps: 5, progress: false}}
 eval: {{held_out_stride: 4, max_views: 2, schedule_views: 1}}
-log: {{tensorboard: false, snapshot_times_s: [0.0], save_keyframes: true}}
+log: {{tensorboard: false, snapshot_times_s: [0.0], save_keyframes: true, save_mesh: true}}
 sweep:
   variants:
     TSDF-Fusion: {{mapper.name: tsdf}}

@@ -49,6 +49,13 @@ class EvalConfig:
     schedule_views: int = 4
     """Views per protocol in the evaluations during the run (convergence curves); cheaper than the
     final one, evenly spread."""
+    mesh_metrics: bool = True
+    """At the end of a run, mesh the map and score it against the dataset's ground-truth mesh, when
+    it ships one (``metrics.mesh``: accuracy, completion, completion ratio; see
+    :mod:`nerfslam.eval.mesh_metrics`)."""
+    mesh_resolution: int = 256
+    """Voxels along the longest side of the scene box when a NeRF is meshed (the fusion mappers'
+    meshes keep their own grid)."""
 
 
 @dataclasses.dataclass
@@ -66,6 +73,9 @@ class LogConfig:
     """Save the tracker's last packet (window images, depths, variances, poses) as ``keyframes.npz``."""
     save_mapper: bool = True
     """Let the mapper write its artefacts (mesh, checkpoint) into the run folder."""
+    save_mesh: bool = False
+    """Write the map's mesh in the world frame as ``mesh_world.ply`` (+ ``mesh_world.json``), as
+    ``nerfslam-exp export`` does (:mod:`nerfslam.mesh.export`)."""
 
 
 @dataclasses.dataclass

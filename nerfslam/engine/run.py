@@ -1,7 +1,7 @@
 """``run(spec, run_dir)``: one run of tracker -> covariances -> mapper, and everything it writes.
 
 The run folder holds ``config.yaml`` (fully resolved), ``log.txt``, ``metrics.csv``, the mapper's
-artefacts, ``trajectory.txt`` (keyframes, TUM format) and, written last and atomically,
+artefacts, with ``log.save_mesh`` the map's mesh (``mesh_world.ply``), ``trajectory.txt`` (keyframes, TUM format) and, written last and atomically,
 ``results.json``; a failed run leaves ``error.txt`` with the traceback instead.  Every attempt is
 built in a staging folder and swapped in only when it ends (:mod:`nerfslam.engine.run_folder`), so a
 failed or killed rerun never costs the run that had finished before it.
@@ -36,6 +36,7 @@ from nerfslam.engine.snapshots import Snapshots
 from nerfslam.engine.trainer import Trainer
 from nerfslam.eval.protocols import Evaluator
 from nerfslam.eval.tracker_depth import TrackerDepthCollector, tracker_depth_metrics
+from nerfslam.mesh.export import MESH_FILE, finish_run_mesh
 
 log = logging.getLogger("nerfslam")
 
@@ -132,6 +133,10 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         metrics.update(tracker_depth_metrics(depth_collector.depths, sequence.ground_truth, tracker_sim3.scale))
         if cfg.log.save_mapper:
             mapper.save(run_dir)
+        score_mesh = cfg.eval.mesh_metrics and sequence.ground_truth.mesh_path is not None
+        if cfg.log.save_mesh or score_mesh:
+            metrics.update(finish_run_mesh(mapper, evaluator, cfg.eval.mesh_resolution,
+                                           run_dir / MESH_FILE if cfg.log.save_mesh else None, score_mesh))
         _write_trajectory(run_dir / "trajectory.txt", sequence, *mapper.keyframe_poses())
         results = {
             "run_id": spec.run_id, "variant": spec.label, "sweep_index": spec.sweep_index, "grid": spec.grid,

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Protocol
 
 import torch
+import trimesh
 
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.tracking.packet import KeyframePacket
@@ -38,6 +39,10 @@ class Mapper(Protocol):
 
     def keyframe_poses(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current (possibly refined) keyframes: ``(frame_ids (K,), poses (K, 4, 4))``."""
+
+    def mesh(self, resolution: int) -> trimesh.Trimesh:
+        """The map's surface in the map frame as a vertex-coloured mesh; ``resolution``: voxels
+        along the scene box's longest side, where the mapper's mesh has no resolution of its own."""
 
     def save(self, run_dir: Path) -> None:
         """Write the mapper's artefacts (mesh, checkpoint) into ``run_dir``."""

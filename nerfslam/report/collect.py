@@ -26,6 +26,13 @@ PROTOCOLS = ("train_views", "held_out", "novel_views")
 IMAGE_METRICS = ("psnr", "ssim", "depth_l1_cm", "depth_l1_covered_cm", "depth_coverage")
 """Per-protocol metrics of ``results.json["metrics"][protocol]``."""
 
+MESH = "mesh"
+"""The section of ``results.json["metrics"]`` holding the mesh metrics (see :mod:`nerfslam.eval.mesh_metrics`)."""
+MESH_METRICS = ("accuracy_cm", "completion_cm", "completion_ratio")
+"""Metrics of ``results.json["metrics"]["mesh"]``."""
+SECTIONS = {**{p: IMAGE_METRICS for p in PROTOCOLS}, MESH: MESH_METRICS}
+"""The sections of ``results.json["metrics"]`` that tables read, with their metrics, in table order."""
+
 CURVE_REQUIRED_COLUMNS = ("Iter", "Dt", "PSNR", "L1")
 """Columns every ``metrics.csv`` starts with (see ``nerfslam.engine.loggers``)."""
 
@@ -41,8 +48,9 @@ class RunResult:
         variant: the sweep variant's label (table rows, legend entries).
         scene: the scene name (table columns).
         sweep_index: position of the run in the sweep; orders the methods.
-        metrics: ``{protocol: {metric: value}}`` for the protocols the run evaluated; a metric that was
-            not computed (or is NaN) is absent.
+        metrics: ``{section: {metric: value}}`` for the protocols the run evaluated and, when its
+            mesh was scored, ``mesh`` (see :data:`SECTIONS`); a metric that was not computed (or is
+            NaN) is absent.
         ate_rmse_cm: trajectory error after Sim(3) alignment, when the run has one.
         wall_s: wall-clock seconds of the run, when recorded.
         experiment: the experiment's name, when recorded.
@@ -164,12 +172,12 @@ def _read_results(path: Path) -> dict[str, Any]:
 
 def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
     metrics: dict[str, dict[str, float]] = {}
-    for protocol in PROTOCOLS:
-        block = data["metrics"].get(protocol)
+    for section, keys in SECTIONS.items():
+        block = data["metrics"].get(section)
         if isinstance(block, dict):
-            values = {m: v for m in IMAGE_METRICS if (v := _number(block.get(m))) is not None}
+            values = {m: v for m in keys if (v := _number(block.get(m))) is not None}
             if values:
-                metrics[protocol] = values
+                metrics[section] = values
     timing = data.get("timing") or {}
     curve_path = run_dir / "metrics.csv"
     failed_attempt = run_dir / FAILED_ATTEMPT / "error.txt"

@@ -1,5 +1,5 @@
-"""The paper's Table 1 (Depth L1 and PSNR per method and scene) for each protocol, as Markdown and
-LaTeX, and the per-run ``table.csv``.
+"""The paper's Table 1 (Depth L1 and PSNR per method and scene) for each protocol, the mesh metrics
+per method and scene (where runs scored their mesh), as Markdown and LaTeX, and the per-run ``table.csv``.
 
 Cells are means over the runs sharing a (variant, scene) pair, e.g. seeds. ``Avg.`` is the mean of a
 method's scene cells, shown only when the method has every scene of the table (an average over a
@@ -16,12 +16,13 @@ import io
 import math
 import re
 
-from nerfslam.report.collect import IMAGE_METRICS, PROTOCOLS, RunResult, Sweep
+from nerfslam.report.collect import IMAGE_METRICS, MESH, MESH_METRICS, PROTOCOLS, SECTIONS, RunResult, Sweep
 
 PROTOCOL_CAPTIONS = {
     "train_views": "train views (keyframes, refined poses)",
     "held_out": "held-out views (non-keyframes, GT poses Sim(3)-aligned)",
     "novel_views": "novel views (off the camera path, never seen by tracker or mapper, GT poses Sim(3)-aligned)",
+    MESH: "mesh of the map against the ground-truth mesh (world frame, both culled to what the keyframes saw)",
 }
 
 AVERAGE = "Avg."
@@ -55,13 +56,25 @@ METRIC_ROWS = (
 """A method's rows: Depth L1 over every ground-truth pixel (a hole charged its depth), over the
 pixels the method covers, and PSNR (see :func:`nerfslam.eval.metrics.depth_errors`)."""
 
+MESH_ROWS = (
+    MetricRow("accuracy_cm", "Accuracy", "cm", lower_is_better=True),
+    MetricRow("completion_cm", "Completion", "cm", lower_is_better=True),
+    MetricRow("completion_ratio", "Completion ratio", "%", lower_is_better=False),
+)
+"""A method's rows in the mesh table (see :mod:`nerfslam.eval.mesh_metrics`)."""
+
+
+def section_rows(section: str) -> tuple[MetricRow, ...]:
+    """A method's rows in the table of ``section`` (a protocol, or ``mesh``)."""
+    return MESH_ROWS if section == MESH else METRIC_ROWS
+
 
 @dataclasses.dataclass
 class ProtocolTable:
     """Aggregated values of one protocol.
 
     Attributes:
-        protocol: key in ``PROTOCOLS``.
+        protocol: key in ``SECTIONS``: a protocol, or ``mesh``.
         methods: variant labels in sweep order (rows).
         scenes: scene names in sweep order (columns, before ``Avg.``).
         values: ``{(method, metric_key, column): mean}``; absent where no run has the value.
@@ -75,6 +88,11 @@ class ProtocolTable:
     values: dict[tuple[str, str, str], float]
     runs_per_cell: dict[tuple[str, str], int]
     stale: set[tuple[str, str]] = dataclasses.field(default_factory=set)
+
+    @property
+    def rows(self) -> tuple[MetricRow, ...]:
+        """A method's rows in this table."""
+        return section_rows(self.protocol)
 
     def is_stale(self, method: str, column: str) -> bool:
         """Whether the cell (or, for ``Avg.``, any cell of the method) holds a stale run."""
@@ -99,14 +117,16 @@ def _ordered_unique(items: list[str]) -> list[str]:
 
 
 def build_tables(runs: list[RunResult]) -> list[ProtocolTable]:
-    """One :class:`ProtocolTable` per protocol that at least one run evaluated, in ``PROTOCOLS`` order.
+    """One :class:`ProtocolTable` per section (protocol, or ``mesh``) that at least one run has, in
+    ``SECTIONS`` order.
 
     ``runs`` must be in sweep order (as :func:`nerfslam.report.collect.collect_runs` returns them).
     """
     methods = _ordered_unique([r.variant for r in runs])
     scenes = _ordered_unique([r.scene for r in runs])
     tables = []
-    for protocol in PROTOCOLS:
+    for protocol in SECTIONS:
+        rows = section_rows(protocol)
         evaluated = [r for r in runs if protocol in r.metrics]
         if not evaluated:
             continue
@@ -117,11 +137,11 @@ def build_tables(runs: list[RunResult]) -> list[ProtocolTable]:
                 cell_runs = [r for r in evaluated if r.variant == method and r.scene == scene]
                 if cell_runs:
                     counts[(method, scene)] = len(cell_runs)
-                for row in METRIC_ROWS:
+                for row in rows:
                     samples = [r.metrics[protocol][row.key] for r in cell_runs if row.key in r.metrics[protocol]]
                     if samples:
                         values[(method, row.key, scene)] = sum(samples) / len(samples)
-            for row in METRIC_ROWS:
+            for row in rows:
                 per_scene = [values.get((method, row.key, s)) for s in scenes]
                 if all(v is not None for v in per_scene):
                     values[(method, row.key, AVERAGE)] = sum(per_scene) / len(per_scene)
@@ -148,6 +168,11 @@ def _averaging_note(table: ProtocolTable) -> str:
 
 def caption(table: ProtocolTable) -> str:
     """Plain-text caption naming the protocol."""
+    if table.protocol == MESH:
+        return (f"Mesh accuracy and completion (mean point-to-surface distance, each way, of 100k points sampled "
+                f"by area; lower is better) and completion ratio (ground-truth points within 5 cm; higher is "
+                f"better) of {PROTOCOL_CAPTIONS[MESH]}; {_averaging_note(table)}; Avg. is the mean over the "
+                f"scenes (missing when a scene is); best in bold.")
     return (
         f"Geometric (Depth L1, lower is better) and photometric (PSNR, higher is better) accuracy on "
         f"{PROTOCOL_CAPTIONS[table.protocol]}; Depth L1 over every ground-truth pixel (a hole costs its "
@@ -172,7 +197,7 @@ def to_markdown(tables: list[ProtocolTable], sweep: Sweep) -> str:
         out.append("| Method | Metric | " + " | ".join(_md_escape(c) for c in table.columns) + " |")
         out.append("|---|---|" + "---:|" * len(table.columns))
         for method in table.methods:
-            for i, row in enumerate(METRIC_ROWS):
+            for i, row in enumerate(table.rows):
                 arrow = "↓" if row.lower_is_better else "↑"
                 cells = []
                 for column in table.columns:
@@ -253,14 +278,14 @@ def to_latex(tables: list[ProtocolTable], label_prefix: str = "results") -> str:
         ]
         for method in table.methods:
             out.append("    \\midrule")
-            for i, row in enumerate(METRIC_ROWS):
+            for i, row in enumerate(table.rows):
                 arrow = "$\\downarrow$" if row.lower_is_better else "$\\uparrow$"
-                first = f"\\multirow{{{len(METRIC_ROWS)}}}{{*}}{{\\textbf{{{latex_escape(method)}}}}}" if i == 0 else ""
+                first = f"\\multirow{{{len(table.rows)}}}{{*}}{{\\textbf{{{latex_escape(method)}}}}}" if i == 0 else ""
                 cells = [
                     _latex_value(table.values.get((method, row.key, c)), table.is_best(method, row, c))
                     for c in table.columns
                 ]
-                out.append(f"    {first} & \\textbf{{{row.name}}} [{row.unit}] {arrow} & " + " & ".join(cells) + " \\\\")
+                out.append(f"    {first} & \\textbf{{{row.name}}} [{latex_escape(row.unit)}] {arrow} & " + " & ".join(cells) + " \\\\")
         out += [
             "    \\bottomrule",
             "  \\end{tabular}",
@@ -273,23 +298,26 @@ def to_latex(tables: list[ProtocolTable], label_prefix: str = "results") -> str:
 
 
 def to_csv(runs: list[RunResult]) -> str:
-    """``table.csv``: one row per run and evaluated protocol.
+    """``table.csv``: one row per run and evaluated section (protocol, or ``mesh``).
 
     Columns: run_id, variant, scene, protocol, psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
-    depth_coverage, then ate_rmse_cm when any run has one, then wall_s; missing values are empty cells.
+    depth_coverage, then accuracy_cm, completion_cm, completion_ratio when any run scored its mesh
+    (filled on its ``mesh`` row), then ate_rmse_cm when any run has one, then wall_s; missing values
+    are empty cells.
     """
     with_ate = any(r.ate_rmse_cm is not None for r in runs)
-    fields = ["run_id", "variant", "scene", "protocol", *IMAGE_METRICS]
+    with_mesh = any(MESH in r.metrics for r in runs)
+    fields = ["run_id", "variant", "scene", "protocol", *IMAGE_METRICS, *(MESH_METRICS if with_mesh else ())]
     fields += ["ate_rmse_cm"] * with_ate + ["wall_s"]
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=fields, lineterminator="\n", restval="")
     writer.writeheader()
     for run in runs:
-        for protocol in PROTOCOLS:
-            if protocol not in run.metrics:
+        for section, keys in SECTIONS.items():
+            if section not in run.metrics:
                 continue
-            row = {"run_id": run.run_id, "variant": run.variant, "scene": run.scene, "protocol": protocol,
-                   **{k: run.metrics[protocol].get(k, "") for k in IMAGE_METRICS},
+            row = {"run_id": run.run_id, "variant": run.variant, "scene": run.scene, "protocol": section,
+                   **{k: run.metrics[section].get(k, "") for k in keys},
                    "wall_s": "" if run.wall_s is None else run.wall_s}
             if with_ate:
                 row["ate_rmse_cm"] = "" if run.ate_rmse_cm is None else run.ate_rmse_cm

@@ -2,7 +2,7 @@
 reads and the ``log.*`` settings that make a run write it).
 
 - :func:`overview_figure` (Fig. 1): input keyframe, its depth uncertainty, the window's point cloud
-  thresholded by uncertainty, and the map rendered from the same pose.
+  thresholded by uncertainty, the map rendered from the same pose, and the map's mesh.
 - :func:`render_grid_figure` (Fig. 5): renders of several runs after the same mapping time.
 - :func:`depth_weighting_figure` (Fig. 6): raw vs weighted depth renders, and the tracker's point
   cloud before and after thresholding.
@@ -30,6 +30,7 @@ from nerfslam.atomic import atomic_write
 from nerfslam.data.images import resize_depth, resize_rgb
 from nerfslam.eval.metrics import depth_l1_cm, psnr
 from nerfslam.eval.tracker_depth import calibration_bins
+from nerfslam.mesh.view import render_image, run_scene
 from nerfslam.viz.point_cloud import point_cloud_image
 from nerfslam.viz.run_files import (
     Snapshot, map_unit, open_sequence, read_keyframe_render, read_keyframes, read_snapshot, run_label,
@@ -124,9 +125,11 @@ def _robust_focus(points: np.ndarray) -> np.ndarray:
 
 def overview_figure(run_dir: Path, out_stem: Path, frame: int | None = None,
                     max_sigma: float = PAPER_MAX_SIGMA, cloud_stride: int = 1) -> list[Path]:
-    """Fig. 1: input keyframe, predicted depth sigma, thresholded point cloud of the window, map render.
+    """Fig. 1: input keyframe, predicted depth sigma, thresholded point cloud of the window, map
+    render, and the map's mesh with the keyframe cameras (the view of ``nerfslam-exp show``).
 
-    Reads ``keyframes.npz`` and ``renders/final_keyframe<frame>.npz``.
+    Reads ``keyframes.npz``, ``renders/final_keyframe<frame>.npz`` and ``mesh_world.ply`` (exported
+    first when missing, see :mod:`nerfslam.mesh.export`).
 
     Args:
         run_dir: a run made with ``log.save_keyframes: true`` and a tracker that gives depth.
@@ -148,8 +151,9 @@ def overview_figure(run_dir: Path, out_stem: Path, frame: int | None = None,
     if len(points) == 0:
         raise ValueError(f"{window.path}: no pixel has sigma_d <= {max_sigma:g} {unit}; nothing to show")
 
-    fig = Figure(figsize=(17, 3.9), dpi=150, layout="constrained")
-    axes = fig.subplots(1, 4, width_ratios=[1, 1.15, 1.1, 1])
+    scene = run_scene(run_dir)
+    fig = Figure(figsize=(21, 3.9), dpi=150, layout="constrained")
+    axes = fig.subplots(1, 5, width_ratios=[1, 1.15, 1.1, 1, 1.1])
     _image_axis(axes[0], window.images[k], f"input keyframe (frame {frame_id})")
     shown = sigma[k][np.isfinite(sigma[k]) & (sigma[k] > 0)]
     if shown.size == 0:
@@ -170,7 +174,9 @@ def overview_figure(run_dir: Path, out_stem: Path, frame: int | None = None,
                  f"window point cloud, σ_d ≤ {max_sigma:g} {unit}\n({len(points):,} points, {kept:.0f}% kept; "
                  f"{len(window.frame_ids)} keyframes in red)")
     _image_axis(axes[3], render_rgb, f"map rendered from keyframe {frame_id}")
-    fig.suptitle(f"{run_label(run_dir)}: input, uncertainty, thresholded point cloud and map render")
+    _image_axis(axes[4], render_image(scene.mesh, scene.lines, scene.view, CLOUD_SIZE).astype(np.float32) / 255.0,
+                f"map mesh ({scene.subtitle.split(';')[0]})\nkeyframe cameras in orange")
+    fig.suptitle(f"{run_label(run_dir)}: input, uncertainty, thresholded point cloud, map render and mesh")
     return save_figure(fig, out_stem)
 
 

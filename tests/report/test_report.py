@@ -31,10 +31,12 @@ def _protocol(psnr: float, l1: float) -> dict:
             "per_frame": {"psnr": [psnr, psnr], "ssim": [0.5, 0.5], "depth_l1_cm": [l1, l1]}}
 
 
-def _write_run(exp: Path, run_id, variant, index, scene, train, held, ate, curve_rows=None):
+def _write_run(exp: Path, run_id, variant, index, scene, train, held, ate, curve_rows=None, mesh=None):
     run_dir = exp / "runs" / run_id
     run_dir.mkdir(parents=True)
     metrics = {"train_views": _protocol(*train)}
+    if mesh is not None:
+        metrics["mesh"] = dict(zip(("accuracy_cm", "completion_cm", "completion_ratio"), mesh))
     if held is not None:
         metrics["held_out"] = _protocol(*held)
     if ate is not None:
@@ -141,6 +143,25 @@ def test_csv_has_one_row_per_run_and_protocol(experiment):
         ("weighted__scene-diorama__seed-0", "train_views", 26.0, 1.5, 10.0)
     room = next(r for r in rows if r["run_id"] == "weighted__scene-room_0__seed-0")
     assert room["ate_rmse_cm"] == ""
+
+
+def test_mesh_metrics_get_their_own_table_and_csv_rows(tmp_path):
+    exp = tmp_path / "table_fusion"
+    _write_run(exp, "tsdf", "TSDF-Fusion", 0, "diorama", (25.0, 9.0), None, None, mesh=(3.0, 2.0, 91.0))
+    _write_run(exp, "sigma", "sigma-Fusion", 1, "diorama", (25.0, 8.0), None, None, mesh=(2.5, 2.5, 93.0))
+    _write_run(exp, "nerf", "NeRF", 2, "diorama", (30.0, 5.0), None, None)  # mesh not scored
+    write_report(exp)
+    md = (exp / "table.md").read_text()
+    mesh = _markdown_table(md, "Mesh of the map against the ground-truth mesh")
+    assert mesh[("TSDF-Fusion", "Accuracy")] == ["3.00", "3.00"]
+    assert mesh[("sigma-Fusion", "Accuracy")] == ["**2.50**", "**2.50**"]
+    assert mesh[("TSDF-Fusion", "Completion")] == ["**2.00**", "**2.00**"]  # lower is better
+    assert mesh[("sigma-Fusion", "Completion ratio")] == ["**93.00**", "**93.00**"]  # higher is better
+    assert mesh[("NeRF", "Accuracy")] == ["—", "—"]
+    with open(exp / "table.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["protocol"] == "mesh"]
+    assert [(r["run_id"], float(r["completion_ratio"]), r["psnr"]) for r in rows] == [("tsdf", 91.0, ""), ("sigma", 93.0, "")]
+    assert "Completion ratio} [\\%]" in (exp / "table.tex").read_text()
 
 
 def test_plots_are_valid_png_and_svg(report):

@@ -203,8 +203,9 @@ class TSDFMapper:
 
     # -- the rest -----------------------------------------------------------------------------------
 
-    def mesh(self) -> trimesh.Trimesh:
-        """The fused surface (empty before anything was fused)."""
+    def mesh(self, resolution: int | None = None) -> trimesh.Trimesh:
+        """The fused surface (empty before anything was fused); at the grid's own resolution
+        (``mapper.voxels``), whatever ``resolution`` asks."""
         return self._current_renderer().mesh
 
     def _current_renderer(self) -> MeshRenderer:

@@ -123,9 +123,11 @@ class KeyframeStore:
             self._variances[slots] = packet.depth_variances.to(self.device, torch.float32)
         return slots[new_mask], moved
 
-    def restore_poses(self, frame_ids: torch.Tensor, poses: torch.Tensor) -> None:
-        """Hold the keyframes ``frame_ids (K,)`` with prior ``poses (K, 4, 4)`` and no images (a map
-        loaded from a checkpoint: it renders and reports its keyframe poses, it does not train)."""
+    def restore_poses(self, frame_ids: torch.Tensor, poses: torch.Tensor, intrinsics: Intrinsics | None = None) -> None:
+        """Hold the keyframes ``frame_ids (K,)`` with prior ``poses (K, 4, 4)``, seen with
+        ``intrinsics``, and no images (a map loaded from a checkpoint: it renders and reports its
+        keyframe poses, it does not train)."""
+        self.intrinsics = intrinsics
         self.slots = {int(i): k for k, i in enumerate(frame_ids)}
         self._ids = frame_ids.to(torch.int64).clone()
         self._poses = poses.to(self.device, torch.float32).clone()

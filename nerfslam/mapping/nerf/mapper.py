@@ -17,6 +17,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import trimesh
 
 from nerfslam import hardware
 from nerfslam.config.errors import ConfigError
@@ -26,6 +27,7 @@ from nerfslam.mapping.base import Render
 from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
+from nerfslam.mapping.nerf.meshing import fused_renders_mesh
 from nerfslam.mapping.nerf.mlp import row_bucket
 from nerfslam.mapping.nerf.occupancy import OccupancyGrid, PackedSamples, cell_indices, density_snapshot, terminate_early
 from nerfslam.mapping.nerf.pose_refinement import PoseCorrections
@@ -356,10 +358,21 @@ class NeRFMapper:
         with torch.no_grad():
             return self.keyframes.frame_ids.clone(), self._refined_poses(grad=False).cpu()
 
+    def mesh(self, resolution: int = 256) -> trimesh.Trimesh:
+        """The field's surface in the map frame, vertex-coloured: the renders of every keyframe from
+        its refined pose fused into a TSDF of ``resolution`` voxels along the box's longest side (see
+        :mod:`nerfslam.mapping.nerf.meshing`)."""
+        self.build_field()
+        if self.keyframes.intrinsics is None:
+            raise ValueError("NeRFMapper.mesh: the keyframes' intrinsics are unknown (a checkpoint written "
+                             "before they were saved); rerun to get a map that can be meshed")
+        _, poses = self.keyframe_poses()
+        return fused_renders_mesh(self.render, poses, self.keyframes.intrinsics, self._bounds, resolution)
+
     def save(self, run_dir: Path) -> None:
         """Write ``nerf_mapper.ckpt`` into ``run_dir``: config, bounds, field state (hash table and MLP
         weights in float16, which halves the ~60 MB table of the default grid), occupancy grid, frame
-        ids, prior poses and pose corrections."""
+        ids, prior poses, their intrinsics and pose corrections."""
         self.build_field()
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -372,6 +385,7 @@ class NeRFMapper:
             "occupancy": None if self.occupancy is None else {k: v.cpu() for k, v in self.occupancy.state_dict().items()},
             "frame_ids": self.keyframes.frame_ids.clone(),
             "prior_poses": self.keyframes.poses.cpu(),
+            "intrinsics": None if self.keyframes.intrinsics is None else dataclasses.asdict(self.keyframes.intrinsics),
             "pose_twists": self.poses.twists.detach().cpu(),
         }
         tmp = run_dir / "nerf_mapper.ckpt.tmp"
@@ -392,7 +406,8 @@ class NeRFMapper:
         if mapper.occupancy is not None and checkpoint["occupancy"] is not None:
             mapper.occupancy.load_state_dict(checkpoint["occupancy"])
         mapper.iteration = checkpoint["iteration"]
-        mapper.keyframes.restore_poses(checkpoint["frame_ids"], checkpoint["prior_poses"])
+        mapper.keyframes.restore_poses(checkpoint["frame_ids"], checkpoint["prior_poses"],
+                                       None if checkpoint.get("intrinsics") is None else Intrinsics(**checkpoint["intrinsics"]))
         mapper.poses.grow(len(checkpoint["frame_ids"]))
         with torch.no_grad():
             mapper.poses.twists.copy_(checkpoint["pose_twists"].to(mapper.device))

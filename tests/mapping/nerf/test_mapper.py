@@ -144,6 +144,12 @@ def test_save_writes_a_loadable_checkpoint(room, tmp_path):
     table = mapper.field.grid.table
     torch.testing.assert_close(checkpoint["field"]["grid.table"].float(), table.detach(), atol=1e-3, rtol=1e-3)
     assert not list(tmp_path.glob("*.tmp"))
+    # The loaded map meshes as the live one does: same poses, intrinsics, box and field.
+    loaded = NeRFMapper.load(tmp_path)
+    assert loaded.keyframes.intrinsics == mapper.keyframes.intrinsics
+    live_mesh, loaded_mesh = mapper.mesh(32), loaded.mesh(32)
+    assert len(live_mesh.faces) > 0
+    np.testing.assert_allclose(loaded_mesh.vertices, live_mesh.vertices, atol=0.05)
 
 
 def test_keyframe_store_keeps_every_keyframe_of_sliding_windows():
