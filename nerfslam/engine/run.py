@@ -1,8 +1,8 @@
 """``run(spec, run_dir)``: one run of tracker -> covariances -> mapper, and everything it writes.
 
 The run folder holds ``config.yaml`` (fully resolved), ``log.txt``, ``metrics.csv``, the mapper's
-artefacts, with ``log.save_mesh`` the map's mesh (``mesh_world.ply``), ``trajectory.txt`` (keyframes, TUM format) and, written last and atomically,
-``results.json``; a failed run leaves ``error.txt`` with the traceback instead.  Every attempt is
+artefacts, with ``log.save_mesh`` the map's mesh (``mesh_world.ply``), ``trajectory.txt``
+(keyframes, TUM format) and, written last and atomically, ``results.json``; a failed run leaves ``error.txt`` with the traceback instead.  Every attempt is
 built in a staging folder and swapped in only when it ends (:mod:`nerfslam.engine.run_folder`), so a
 failed or killed rerun never costs the run that had finished before it.
 """

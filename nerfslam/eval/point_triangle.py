@@ -50,12 +50,14 @@ def _squared_distance(p: np.ndarray, t: np.ndarray) -> float:
     return _dot(rx, ry, rz, rx, ry, rz)
 
 
-@numba.njit(parallel=True, cache=True, fastmath=False)
+# Serial: a few tens of ms for 10^6 pairs, and a cached parallel kernel once failed to load
+# ("_numba_unpickle returned a result with an exception set") after a process was killed mid-write.
+@numba.njit(cache=True, fastmath=False)
 def nearest_candidate_distance(points: np.ndarray, triangles: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """``(N,)`` distance from each of ``points (N, 3)`` to the nearest of its candidate triangles
     ``triangles[candidates[n]]`` (``triangles (F, 3, 3)`` float64, ``candidates (N, k)`` int64)."""
     out = np.empty(points.shape[0])
-    for n in numba.prange(points.shape[0]):
+    for n in range(points.shape[0]):
         best = np.inf
         for j in range(candidates.shape[1]):
             best = min(best, _squared_distance(points[n], triangles[candidates[n, j]]))
