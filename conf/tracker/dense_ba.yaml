@@ -12,7 +12,10 @@ init_iterations: 10     # LM iterations of the two-view start
 final_iterations: 8     # LM iterations of the last BA at the end of the sequence
 init_min_parallax_deg: 1.0
 init_max_flow_px: 12.0  # still not started this far from the first keyframe: restart from here
+init_min_consistent: 0.5   # ... or when less than half of the flow passes the forward-backward check
 init_top_fraction: 0.3  # essential matrix from the 30 % most confident flow vectors
+init_subsets: 4         # ... checked on 4 disjoint random subsets of them:
+init_max_disagreement_deg: 30.0   # each subset's translation within 30 deg of the whole's, or wait
 flow_noise_px: 0.25     # std of a confidence-1 flow vector (BA px): weights = confidence / 0.25^2
 ba:
   huber_px: 1.0         # Huber threshold, BA pixels

@@ -66,8 +66,20 @@ class DenseBAConfig(ComponentConfig):
     init_max_flow_px: float = 12.0
     """While not initialised, a frame this far (mean flow, BA pixels) from the first keyframe
     replaces it as the reference when the two-view start still fails."""
+    init_min_consistent: float = 0.5
+    """... and so does a frame where fewer than this share of the pixels' flow from the first
+    keyframe passes the forward-backward check (DIS loses track over large displacements, and then
+    returns short, wrong vectors that ``init_max_flow_px`` does not catch)."""
     init_top_fraction: float = 0.3
     """The essential matrix is estimated from this fraction of pixels with the most confident flow."""
+    init_subsets: int = 4
+    """The two-view start is checked on this many disjoint random subsets of those pixels (see
+    ``init_max_disagreement_deg``); 0 skips the check."""
+    init_max_disagreement_deg: float = 30.0
+    """The start commits only when each subset's own essential matrix gives a translation direction
+    within this angle of the whole set's.  Where the flow does not determine the translation (a
+    small baseline that rotation can mimic), the subsets scatter, often to the opposite direction,
+    and an accepted start would mirror the whole trajectory; the tracker waits for more parallax."""
     flow_noise_px: float = 0.25
     """Standard deviation (BA pixels) of a flow vector of confidence 1: BA weights are
     ``confidence / flow_noise_px^2``, so the covariances come out in map units."""
@@ -77,6 +89,9 @@ class DenseBAConfig(ComponentConfig):
     """The DIS flow frontend."""
 
     def __post_init__(self) -> None:
+        if self.init_subsets < 0 or not 0 < self.init_max_disagreement_deg <= 180:
+            raise ValueError(f"tracker: init_subsets >= 0 and init_max_disagreement_deg in (0, 180] are required "
+                             f"(got {self.init_subsets}, {self.init_max_disagreement_deg})")
         if self.ba_downsample < 1 or self.window < 2 or self.neighbors < 1:
             raise ValueError(
                 f"tracker: ba_downsample >= 1, window >= 2 and neighbors >= 1 are required "
@@ -106,6 +121,7 @@ class DenseBATracker:
     ) -> None:
         self.config = config
         cv2.setRNGSeed(seed)  # the essential-matrix RANSAC draws from OpenCV's generator
+        self._rng = np.random.default_rng(seed)  # the start's subsets
         self.intrinsics = intrinsics
         self.covariance = covariance if covariance is not None else MarginalCovariance(MarginalConfig())
         self.device = torch.device(device)
@@ -147,11 +163,7 @@ class DenseBATracker:
         if motion <= self.config.keyframe_flow_px:
             return None
         if not self.initialized:
-            packet = self._initialize(keyframe)
-            if packet is None and motion > self.config.init_max_flow_px:
-                # Too far from the first frame for a reliable flow: start over from this frame.
-                self.keyframes[0] = keyframe
-            return packet
+            return self._initialize(keyframe, motion)
         self._add_keyframe(keyframe)
         return self._adjust(self.config.iterations, frame.index)
 
@@ -195,12 +207,17 @@ class DenseBATracker:
             torch.stack([self.edges[e][1] for e in chosen]),
         )
 
-    def _initialize(self, keyframe: _Keyframe) -> KeyframePacket | None:
-        """Two-view start from the essential matrix; None (and keep waiting) without enough parallax."""
+    def _initialize(self, keyframe: _Keyframe, motion: float) -> KeyframePacket | None:
+        """Two-view start from the essential matrix; None (and keep waiting) while the flow does not
+        determine it.  A frame whose flow from the first one is too long (``motion`` above
+        ``init_max_flow_px``) or mostly inconsistent (DIS lost track: under ``init_min_consistent``
+        of the pixels pass its forward-backward check) becomes the new first frame."""
         first = self.keyframes[0]
         pair = self.flow.pair(first.flow_image, keyframe.flow_image)
         pose = self._relative_pose_from_flow(pair)
         if pose is None:
+            if motion > self.config.init_max_flow_px or (pair.conf_ab > 0).mean() < self.config.init_min_consistent:
+                self.keyframes[0] = keyframe
             return None
         R, t = pose
         depth = self._triangulate(pair.flow_ab, R, t)
@@ -224,29 +241,43 @@ class DenseBATracker:
         return self._adjust(self.config.init_iterations, keyframe.frame_id)
 
     def _relative_pose_from_flow(self, pair: FlowPair) -> tuple[np.ndarray, np.ndarray] | None:
-        """``(R, t)`` with ``x_b = R x_a + t`` (``|t| = 1``) from the flow, or None if ill-posed."""
+        """``(R, t)`` with ``x_b = R x_a + t`` (``|t| = 1``) from the flow, or None if ill-posed: too
+        few confident or inlying vectors, too little parallax, or subsets that disagree on ``t``."""
         conf = pair.conf_ab.reshape(-1)
         pts_a = self._grid.reshape(-1, 2)
         pts_b = pts_a + pair.flow_ab.reshape(-1, 2)
         good = (conf > 0) & (conf >= np.quantile(conf, 1.0 - self.config.init_top_fraction))
-        if good.sum() < 50:
-            return None
-        K = self.ba_intrinsics.K
         pts_a, pts_b = pts_a[good].astype(np.float64), pts_b[good].astype(np.float64)
-        E, mask = cv2.findEssentialMat(pts_a, pts_b, K, method=cv2.RANSAC, prob=0.999, threshold=0.5)
-        if E is None or E.shape[0] < 3:
+        pose = self._essential_pose(pts_a, pts_b)
+        if pose is None:
             return None
-        _, R, t, mask = cv2.recoverPose(E[:3], pts_a, pts_b, K, mask=mask)
-        inliers = mask.reshape(-1) > 0
-        if inliers.sum() < 50:
-            return None
-        K_inv = np.linalg.inv(K)
+        R, t, inliers = pose
+        K_inv = np.linalg.inv(self.ba_intrinsics.K)
         f_a = np.c_[pts_a[inliers], np.ones(inliers.sum())] @ K_inv.T @ R.T
         f_b = np.c_[pts_b[inliers], np.ones(inliers.sum())] @ K_inv.T
         cos = (f_a * f_b).sum(1) / (np.linalg.norm(f_a, axis=1) * np.linalg.norm(f_b, axis=1))
         if np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))) < self.config.init_min_parallax_deg:
             return None
-        return R, t.reshape(3)
+        subsets = np.array_split(self._rng.permutation(len(pts_a)), self.config.init_subsets) if self.config.init_subsets else []
+        for subset in subsets:
+            part = self._essential_pose(pts_a[subset], pts_b[subset])
+            if part is None or np.degrees(np.arccos(np.clip(part[1] @ t, -1.0, 1.0))) > self.config.init_max_disagreement_deg:
+                return None
+        return R, t
+
+    def _essential_pose(self, pts_a: np.ndarray, pts_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(R, t, inliers)`` from the essential matrix of BA-pixel correspondences ``pts_a, pts_b
+        (N, 2)`` (RANSAC, then the decomposition with the most points in front of both cameras);
+        None with fewer than 50 correspondences or inliers."""
+        if len(pts_a) < 50:
+            return None
+        K = self.ba_intrinsics.K
+        E, mask = cv2.findEssentialMat(pts_a, pts_b, K, method=cv2.RANSAC, prob=0.999, threshold=0.5)
+        if E is None or E.shape[0] < 3:
+            return None
+        _, R, t, mask = cv2.recoverPose(E[:3], pts_a, pts_b, K, mask=mask)
+        inliers = mask.reshape(-1) > 0
+        return None if inliers.sum() < 50 else (R, t.reshape(3), inliers)
 
     def _triangulate(self, flow_ab: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Depth in ``a`` of every BA pixel from ``d_b f_b = d_a R f_a + t`` (least squares), ``(h, w)``;

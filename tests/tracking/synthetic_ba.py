@@ -88,7 +88,9 @@ def render_planes(c2w: np.ndarray, intr: Intrinsics, textures: list[np.ndarray])
         # 25 texels per metre along each axis.
         u = (s * np.linalg.norm(a) * 25.0) % size
         v = (r * np.linalg.norm(b) * 25.0) % size
-        sampled = cv2.remap(tex, u.astype(np.float32)[None], v.astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+        shape = (intr.height, intr.width)  # remap's maps must be under 32767 on a side
+        sampled = cv2.remap(tex, u.astype(np.float32).reshape(shape), v.astype(np.float32).reshape(shape),
+                            cv2.INTER_LINEAR).reshape(-1)
         colour = np.where(ok, sampled, colour)
         best_t = np.where(ok, t, best_t)
     depth = (best_t * rays[:, 2]).reshape(intr.height, intr.width)
@@ -96,18 +98,31 @@ def render_planes(c2w: np.ndarray, intr: Intrinsics, textures: list[np.ndarray])
     return rgb * np.array([1.0, 0.9, 0.8], np.float32), depth.astype(np.float32)
 
 
-def planes_sequence(frames: int = 30, width: int = 160, height: int = 120) -> tuple[Intrinsics, list[Frame]]:
-    """A camera sliding 1.2 m sideways with a gentle yaw in front of textured planes (ground truth
-    included in the frames)."""
+def planes_frames(poses: list[np.ndarray], width: int = 160, height: int = 120) -> tuple[Intrinsics, list[Frame]]:
+    """Frames (with ground truth) seen from camera-to-world ``poses`` in front of the textured planes."""
     intr = Intrinsics(0.8 * width, 0.8 * width, width / 2 - 0.5, height / 2 - 0.5, width, height)
     textures = [_noise_texture(seed) for seed in range(len(_PLANES))]
     out = []
-    for k in range(frames):
-        s = k / max(frames - 1, 1)
-        yaw = 0.15 * np.sin(2 * np.pi * s)
-        c2w = np.eye(4)
-        c2w[:3, :3] = cv2.Rodrigues(np.array([0.03 * np.sin(3 * s), yaw, 0.0]))[0]
-        c2w[:3, 3] = [-0.6 + 1.2 * s, -0.1 * np.sin(2 * np.pi * s), 0.3 * s]
+    for k, c2w in enumerate(poses):
         rgb, depth = render_planes(c2w, intr, textures)
         out.append(Frame(k, k / 30.0, rgb, depth, c2w, intr))
     return intr, out
+
+
+def camera(rotation_vector, position) -> np.ndarray:
+    """Camera-to-world ``(4, 4)`` from a rotation vector (radians) and a position (metres)."""
+    c2w = np.eye(4)
+    c2w[:3, :3] = cv2.Rodrigues(np.asarray(rotation_vector, dtype=np.float64))[0]
+    c2w[:3, 3] = position
+    return c2w
+
+
+def planes_sequence(frames: int = 30, width: int = 160, height: int = 120) -> tuple[Intrinsics, list[Frame]]:
+    """A camera sliding 1.2 m sideways with a gentle yaw in front of textured planes (ground truth
+    included in the frames)."""
+    poses = []
+    for k in range(frames):
+        s = k / max(frames - 1, 1)
+        poses.append(camera([0.03 * np.sin(3 * s), 0.15 * np.sin(2 * np.pi * s), 0.0],
+                            [-0.6 + 1.2 * s, -0.1 * np.sin(2 * np.pi * s), 0.3 * s]))
+    return planes_frames(poses, width, height)

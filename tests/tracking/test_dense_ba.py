@@ -138,8 +138,9 @@ class _Forbidden:
 
 @pytest.fixture(scope="module")
 def short_sequence():
-    """30 frames at 160x120 of a camera sliding in front of textured planes (about 2 s to render)."""
-    return planes_sequence(frames=30)
+    """30 frames at 320x240 of a camera sliding in front of textured planes (an 80 x 60 BA grid: on
+    40 x 30 the two-view start's subsets are too small to agree, and it waits for frame 17)."""
+    return planes_sequence(frames=30, width=320, height=240)
 
 
 @pytest.fixture(scope="module")

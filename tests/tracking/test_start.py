@@ -1,0 +1,102 @@
+"""The dense tracker's two-view start on motions that mislead an essential matrix: it waits for a
+translation the flow determines, and the trajectory it then tracks is not mirrored (translation
+against rotation) or garbage."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from nerfslam.config.registry import build, lookup
+from nerfslam.eval.metrics import ate_rmse, trajectory_length
+from synthetic_ba import camera, planes_frames
+
+TUM_CLIP = Path(__file__).resolve().parents[3] / "shared" / "data" / "tum_fr3_teddy"
+
+
+def track(intrinsics, frames, **config):
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(**config), intrinsics=intrinsics, seed=0)
+    first_packet = None
+    for frame in frames:
+        packet = tracker.track(frame.observation() if hasattr(frame, "observation") else frame)
+        first_packet = first_packet or packet
+    tracker.finish()
+    return tracker, first_packet
+
+
+MIRRORED_DEG = 15.0
+"""A trajectory mirrored against its rotation is ~180 deg off after aligning the positions; one that
+is tracked is a few degrees off."""
+
+
+def mirror_and_ate(tracker, gt_c2w: np.ndarray) -> tuple[float, float, float]:
+    """After aligning the keyframe positions (Sim(3)): the largest orientation error (deg), the ATE
+    and the ground-truth path length (m)."""
+    ids, poses = tracker.trajectory()
+    gt = gt_c2w[ids.numpy()]
+    rmse, sim3 = ate_rmse(poses[:, :3, 3].double(), torch.as_tensor(gt[:, :3, 3]))
+    rotation = sim3.rotation.numpy()
+    errors = [Rotation.from_matrix(g[:3, :3].T @ rotation @ p[:3, :3].double().numpy()).magnitude() for g, p in zip(gt, poses)]
+    return float(np.degrees(max(errors))), rmse, float(trajectory_length(torch.as_tensor(gt[:, :3, 3])))
+
+
+def test_a_start_in_pure_rotation_waits_for_translation():
+    """Ten frames turning in place (no translation to determine), then a sideways slide: the start
+    uses a frame of the slide, and the trajectory follows the camera."""
+    poses = [camera([0.0, 0.015 * k, 0.0], [0.0, 0.0, 0.0]) for k in range(10)]
+    poses += [camera([0.0, 0.135 + 0.004 * k, 0.0], [0.03 * k, 0.002 * k**1.5, 0.01 * k]) for k in range(1, 25)]
+    intrinsics, frames = planes_frames(poses, 320, 240)  # an 80 x 60 BA grid: 40 x 30 is too coarse to start
+    tracker, first = track(intrinsics, frames)
+    assert first is not None and int(first.frame_ids[-1]) >= 10
+    worst_deg, ate, length = mirror_and_ate(tracker, np.stack(poses))
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+
+
+def test_forward_then_backward_motion_is_not_mirrored():
+    poses = [camera([0.0, 0.05 * np.sin(k / 6), 0.0], [0.1 * np.sin(k / 8), 0.0, 0.04 * k]) for k in range(20)]
+    poses += [camera([0.0, 0.05 * np.sin((40 - k) / 6), 0.0], [0.1 * np.sin((40 - k) / 8), 0.0, 0.04 * (40 - k)])
+              for k in range(21, 40)]
+    intrinsics, frames = planes_frames(poses)
+    tracker, first = track(intrinsics, frames)
+    worst_deg, ate, length = mirror_and_ate(tracker, np.stack(poses))
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+
+
+def test_a_frozen_camera_in_the_middle_adds_no_keyframe_and_keeps_the_track():
+    """Ten copies of one frame in the middle (a stalled camera or a repeated image)."""
+    poses = [camera([0.0, 0.01 * k, 0.0], [-0.5 + 0.04 * k, 0.1 * np.sin(k / 5), 0.01 * k]) for k in range(26)]
+    intrinsics, frames = planes_frames(poses)
+    frames = frames[:13] + [dataclasses.replace(frames[12], index=13 + i) for i in range(10)] + \
+        [dataclasses.replace(f, index=f.index + 10) for f in frames[13:]]
+    gt = np.stack([f.c2w for f in frames])
+    tracker, _ = track(intrinsics, frames)
+    ids, _ = tracker.trajectory()
+    assert not any(13 <= i < 23 for i in ids.tolist())
+    worst_deg, ate, length = mirror_and_ate(tracker, gt)
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+
+
+@pytest.mark.skipif(not TUM_CLIP.is_dir(), reason="the TUM fr3/teddy clip is not in ../shared/data")
+def test_the_real_clip_played_backwards_is_not_mirrored(tmp_path):
+    """The shared TUM teddy clip in reverse order, restamped at 30 Hz, each frame keeping its pose:
+    its first frames have too little baseline for their essential matrix, whose translation came
+    out reversed and mirrored the whole trajectory (176 deg off after aligning the positions)."""
+    lines = [line.split() for line in (TUM_CLIP / "associations.txt").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    gt = np.loadtxt(TUM_CLIP / "groundtruth.txt", comments="#")
+    rgb, depth, poses = [], [], []
+    for k, (stamp, rgb_path, _, depth_path) in enumerate(reversed(lines)):
+        new = 1000.0 + k / 30.0
+        rgb.append(f"{new:.6f} {TUM_CLIP / rgb_path}")
+        depth.append(f"{new:.6f} {TUM_CLIP / depth_path}")
+        poses.append(f"{new:.6f} " + " ".join(map(str, gt[np.abs(gt[:, 0] - float(stamp)).argmin(), 1:])))
+    for name, rows in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", poses)):
+        (tmp_path / name).write_text("\n".join(rows) + "\n")
+    tum = lookup("dataset", "tum")
+    sequence = build("dataset", tum.config_cls(name="tum", path=str(tmp_path), camera="fr3", width=320, height=240))
+    tracker, _ = track(sequence.intrinsics, sequence.observations())
+    worst_deg, ate, length = mirror_and_ate(tracker, sequence.ground_truth.poses)
+    assert worst_deg < MIRRORED_DEG and ate < 0.05 * length
