@@ -2,8 +2,10 @@
 
 Per frame, the flow from the last keyframe decides whether the frame becomes a keyframe (mean flow
 above ``keyframe_flow_px`` BA pixels).  The first two keyframes are initialised from the essential
-matrix of their flow, with the scale set so that the first keyframe's median depth is 1 (a pixel
-whose flow informs its depth less than the BA's depth prior starts at that median); each later
+matrix of their flow, once disjoint subsets of the flow agree on its translation (where they do
+not, the baseline is too small for the flow to tell translation from rotation, and a start there
+can mirror the whole trajectory), with the scale set so that the first keyframe's median depth is 1
+(a pixel whose flow informs its depth less than the BA's depth prior starts at that median); each later
 keyframe starts at the previous keyframe's pose, refined by motion-only BA against the window's
 depths, with its depths propagated from the previous keyframe through the flow.  Then the window
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors)
