@@ -1,5 +1,5 @@
 """Writes that appear complete or not at all: a killed process never leaves a half-written file or
-folder under its final name (DESIGN.md section 4)."""
+folder under its final name (README, "Run folders")."""
 
 from __future__ import annotations
 

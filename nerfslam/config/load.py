@@ -1,6 +1,6 @@
 """Read experiment YAML: ``inherit_from``, merging, dotted overrides, and where each key came from.
 
-Merging rules (DESIGN.md section 4): dicts merge, lists and scalars replace, later wins.  A
+Merging rules (README, "How configs compose"): dicts merge, lists and scalars replace, later wins.  A
 component node whose ``name`` changes is replaced rather than merged, so choosing another component
 starts it from its own defaults plus the keys given (as Hydra's config groups do), instead of
 carrying the old component's leftover keys into the new one.

@@ -112,7 +112,7 @@ def ssim(
 
 
 def depth_errors(pred: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-    """Depth L1 two ways, so that neither hides the other (DESIGN.md section 6).
+    """Depth L1 two ways, so that neither hides the other (README, "Evaluation protocols").
 
     A target pixel is valid when finite and > 0; a prediction is a hole where it is NaN, inf or <= 0
     (nothing rendered).

@@ -1,4 +1,4 @@
-"""The evaluation protocols (DESIGN.md section 6): which views are rendered, from which poses.
+"""The evaluation protocols (README, "Evaluation protocols"): which views are rendered, from which poses.
 
 - ``train_views``: keyframes rendered from the mapper's (refined) poses, compared with the input
   image and the ground-truth depth (the paper's protocol; it flatters a method that overfits).

@@ -95,14 +95,3 @@ def se3_inverse(T: torch.Tensor) -> torch.Tensor:
     out[..., :3, 3] = -(R_t @ T[..., :3, 3:])[..., 0]
     out[..., 3, 3] = 1
     return out
-
-
-def se3_adjoint(T: torch.Tensor) -> torch.Tensor:
-    """Adjoint ``(..., 6, 6)`` of ``T (..., 4, 4)`` for ``(omega, v)`` twists:
-    ``se3_exp(Ad(T) xi) == T se3_exp(xi) T^-1``."""
-    R, t = T[..., :3, :3], T[..., :3, 3]
-    Ad = torch.zeros(*T.shape[:-2], 6, 6, dtype=T.dtype, device=T.device)
-    Ad[..., :3, :3] = R
-    Ad[..., 3:, 3:] = R
-    Ad[..., 3:, :3] = skew(t) @ R
-    return Ad
