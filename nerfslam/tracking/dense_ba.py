@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 import torch
 
+from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.data.types import Frame
 from nerfslam.geometry.camera import Intrinsics
@@ -91,14 +92,14 @@ class DenseBAConfig(ComponentConfig):
     """The DIS flow frontend."""
 
     def __post_init__(self) -> None:
-        if self.init_subsets < 0 or not 0 < self.init_max_disagreement_deg <= 180:
-            raise ValueError(f"tracker: init_subsets >= 0 and init_max_disagreement_deg in (0, 180] are required "
-                             f"(got {self.init_subsets}, {self.init_max_disagreement_deg})")
-        if self.ba_downsample < 1 or self.window < 2 or self.neighbors < 1:
-            raise ValueError(
-                f"tracker: ba_downsample >= 1, window >= 2 and neighbors >= 1 are required "
-                f"(got {self.ba_downsample}, {self.window}, {self.neighbors})"
-            )
+        for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
+                        ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
+                        ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
+                        ("init_min_consistent", 0 <= self.init_min_consistent <= 1)):
+            if not ok:
+                raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
+                                  "(ba_downsample >= 1, window >= 2, neighbors >= 1, init_subsets >= 0, "
+                                  "init_max_disagreement_deg in (0, 180], init_min_consistent in [0, 1])")
 
 
 @dataclasses.dataclass

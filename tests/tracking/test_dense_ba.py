@@ -274,3 +274,15 @@ def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
     inner = rho[1 : band // tracker.config.ba_downsample - 2, 2:-2]  # clear of the texture's blur
     assert inner.numel() > 20
     assert torch.allclose(inner, torch.ones_like(inner), atol=1e-3)
+
+
+@pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5"])
+def test_bad_tracker_settings_fail_when_the_config_loads(override):
+    """Before any run starts (so --dry-run catches them), naming the key."""
+    from pathlib import Path
+
+    from nerfslam.config.errors import ConfigError
+    from nerfslam.config.sweep import load_experiment
+
+    with pytest.raises(ConfigError, match=override.split("=")[0].replace(".", r"\.")):
+        load_experiment(Path(__file__).parents[2] / "conf" / "slam.yaml", [override])
