@@ -48,6 +48,21 @@ def test_misspelt_key_exits_nonzero_naming_key_and_suggestion(experiment, capsys
     assert "mapper.rat" in err and "did you mean rate?" in err and "command line" in err
 
 
+@pytest.mark.parametrize("override", ["mapper.voxels=4", "trainer.max_steps=-1", "dataset.stride=0",
+                                      "tracker.window=0", "dataset.fx=500"])
+def test_a_value_a_component_would_refuse_fails_the_dry_run(override, capsys, tmp_path):
+    """Range checks run when the config is made, so --dry-run catches them, naming the key
+    (``dataset.fx`` alone: explicit intrinsics come in fours)."""
+    from pathlib import Path
+
+    smoke = Path(__file__).parents[1] / "conf" / "smoke.yaml"
+    args = [str(smoke), override, "--dry-run", "--out", str(tmp_path / "o")]
+    if override.startswith("dataset.fx"):
+        args[1:1] = ["dataset=replica", "dataset.path=" + str(tmp_path)]
+    assert main(args) == 2
+    assert override.split("=")[0] in capsys.readouterr().err
+
+
 def test_failed_run_gives_nonzero_exit_and_names_it(experiment, tmp_path):
     result = nerfslam_exp(experiment, "dataset.fail_at=3", "--variant", "no depth", "--out", tmp_path / "o")
     assert result.returncode == 1

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal
 
+from nerfslam.config.errors import ConfigError
+
 
 
 @dataclasses.dataclass
@@ -29,6 +31,11 @@ class TrainerConfig:
     """Evaluate every this many seconds of mapping time (0 = off)."""
     progress: bool = True
     """Show a live progress line when stderr is a terminal (never under CI)."""
+
+    def __post_init__(self) -> None:
+        for key in ("max_steps", "max_time_s", "frames_per_step", "eval_every_steps", "eval_every_s"):
+            if not getattr(self, key) >= 0:
+                raise ConfigError(f"trainer.{key}: must be non-negative, got {getattr(self, key)!r}")
 
 
 @dataclasses.dataclass

@@ -49,6 +49,12 @@ class DatasetConfig(ComponentConfig):
     height: int = 0
     """Resize frames to this height (0 = native)."""
 
+    def __post_init__(self) -> None:
+        if self.stride < 1:
+            raise ConfigError(f"dataset.stride: must be at least 1, got {self.stride}")
+        if self.start < 0 or self.width < 0 or self.height < 0:
+            raise ConfigError("dataset.start, dataset.width and dataset.height must not be negative")
+
 
 @dataclasses.dataclass
 class PinholeDatasetConfig(DatasetConfig):
@@ -64,6 +70,10 @@ class PinholeDatasetConfig(DatasetConfig):
     """Width of the files (with explicit intrinsics)."""
     image_height: int = 480
     """Height of the files (with explicit intrinsics)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.explicit_intrinsics()  # all four or none, checked when the config is made
 
     def explicit_intrinsics(self) -> Intrinsics | None:
         """The intrinsics given in the config, or None when none are.
@@ -194,10 +204,6 @@ class Sequence:
     ) -> None:
         if not files.rgb:
             raise DataError(f"{source}: no frames")
-        if config.stride < 1:
-            raise ConfigError(f"dataset.stride: must be at least 1, got {config.stride}")
-        if config.start < 0 or config.width < 0 or config.height < 0:
-            raise ConfigError("dataset.start, dataset.width and dataset.height must not be negative")
         stop = None if config.stop == -1 else config.stop
         self.native_indices = np.arange(len(files.rgb))[config.start : stop : config.stride]
         if self.native_indices.size == 0:

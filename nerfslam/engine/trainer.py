@@ -41,8 +41,6 @@ class Trainer:
     """
 
     def __init__(self, config: TrainerConfig, callbacks: list[Callback]):
-        if config.max_steps < 0 or config.max_time_s < 0 or config.frames_per_step < 0:
-            raise ValueError("trainer: max_steps, max_time_s and frames_per_step must be >= 0")
         self.config = config
         self.callbacks = callbacks
 

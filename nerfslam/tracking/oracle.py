@@ -86,6 +86,9 @@ class OracleTrackerConfig(ComponentConfig):
     seed: int | None = None
     """Seed of the noise; None = the run's seed."""
 
+    def __post_init__(self) -> None:
+        _check_config(self)
+
 
 class PoseNoise:
     """Left perturbations ``T = exp(xi) T_gt`` with ``xi = (omega, v) ~ N(0, diag(s_r^2 I, s_t^2 I))``."""
@@ -288,7 +291,6 @@ class OracleTracker:
     """Estimates are ground truth (plus zero-mean noise): the engine may give the mapper the scene's bounds."""
 
     def __init__(self, config: OracleTrackerConfig, ground_truth: Any = None, seed: int = 0, **_: Any) -> None:
-        _check_config(config)
         if ground_truth is None:
             raise ConfigError("tracker.name: the oracle tracker needs the dataset's ground truth, and none was given")
         poses = np.asarray(ground_truth.poses, dtype=np.float64)

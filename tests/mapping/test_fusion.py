@@ -226,17 +226,18 @@ def test_bounds_from_the_depths_when_none_are_given(room, gt_packets):
 
 
 @pytest.mark.parametrize(
-    "config, message",
+    "config_cls, values, message",
     [
-        (TSDFConfig(voxels=4), "mapper.voxels"),
-        (TSDFConfig(truncation_voxels=1.5), "mapper.truncation_voxels"),
-        (SigmaFusionConfig(weighting="inverse_depth"), "mapper.weighting"),
-        (SigmaFusionConfig(max_sigma=-0.1), "mapper.max_sigma"),
+        (TSDFConfig, {"voxels": 4}, "mapper.voxels"),
+        (TSDFConfig, {"truncation_voxels": 1.5}, "mapper.truncation_voxels"),
+        (SigmaFusionConfig, {"weighting": "inverse_depth"}, "mapper.weighting"),
+        (SigmaFusionConfig, {"max_sigma": -0.1}, "mapper.max_sigma"),
+        (SigmaFusionConfig, {"voxels": 4}, "mapper.voxels"),  # the base class's checks too
     ],
 )
-def test_bad_config_values_are_named(config, message):
+def test_bad_config_values_are_named_when_the_config_is_made(config_cls, values, message):
     with pytest.raises(ConfigError, match=message):
-        build("mapper", config)
+        config_cls(**values)
 
 
 def test_packets_without_depth_are_refused(room):

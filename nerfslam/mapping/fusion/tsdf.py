@@ -61,6 +61,14 @@ class TSDFConfig(ComponentConfig):
     """When no scene bounds are given, the bounds of the first keyframes' depths are grown by this
     fraction of their extent on each side."""
 
+    def __post_init__(self) -> None:
+        if not (isinstance(self.voxels, int) and self.voxels >= 8):
+            raise ConfigError(f"mapper.voxels: must be an integer of at least 8, got {self.voxels!r}")
+        if not self.truncation_voxels >= 2:
+            raise ConfigError(f"mapper.truncation_voxels: must be at least 2 voxels, got {self.truncation_voxels!r}")
+        if not self.bounds_padding >= 0:
+            raise ConfigError(f"mapper.bounds_padding: must be non-negative, got {self.bounds_padding!r}")
+
 
 @dataclasses.dataclass
 class SigmaFusionConfig(TSDFConfig):
@@ -73,6 +81,13 @@ class SigmaFusionConfig(TSDFConfig):
     depths) or ``inverse_sigma`` (1 / sigma, as the official implementation weighted)."""
     max_sigma: float | None = None
     """Depth pixels whose standard deviation exceeds this (map units) are not fused; None = all."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.weighting not in ("inverse_variance", "inverse_sigma"):
+            raise ConfigError(f"mapper.weighting: must be inverse_variance or inverse_sigma, got {self.weighting!r}")
+        if self.max_sigma is not None and not self.max_sigma > 0:
+            raise ConfigError(f"mapper.max_sigma: must be positive or null, got {self.max_sigma!r}")
 
 
 @dataclasses.dataclass
@@ -95,15 +110,6 @@ class _Keyframe:
         )
 
 
-def _check_config(c: TSDFConfig) -> None:
-    if not (isinstance(c.voxels, int) and c.voxels >= 8):
-        raise ConfigError(f"mapper.voxels: must be an integer of at least 8, got {c.voxels!r}")
-    if not c.truncation_voxels >= 2:
-        raise ConfigError(f"mapper.truncation_voxels: must be at least 2 voxels, got {c.truncation_voxels!r}")
-    if not c.bounds_padding >= 0:
-        raise ConfigError(f"mapper.bounds_padding: must be non-negative, got {c.bounds_padding!r}")
-
-
 @register("mapper", "tsdf", TSDFConfig)
 class TSDFMapper:
     """Fuses keyframe depth maps into a TSDF voxel grid, one keyframe per :meth:`step`.
@@ -120,7 +126,6 @@ class TSDFMapper:
     """
 
     def __init__(self, config: TSDFConfig, bounds: Any = None, device: torch.device | str = "cpu", **_: Any) -> None:
-        _check_config(config)
         self.config = config
         self.device = torch.device(device)
         self._bounds = None if bounds is None else np.asarray(bounds, dtype=np.float64)
@@ -254,10 +259,6 @@ class SigmaFusionMapper(TSDFMapper):
     """
 
     def __init__(self, config: SigmaFusionConfig, **context: Any) -> None:
-        if config.weighting not in ("inverse_variance", "inverse_sigma"):
-            raise ConfigError(f"mapper.weighting: must be inverse_variance or inverse_sigma, got {config.weighting!r}")
-        if config.max_sigma is not None and not config.max_sigma > 0:
-            raise ConfigError(f"mapper.max_sigma: must be positive or null, got {config.max_sigma!r}")
         super().__init__(config, **context)
 
     def pixel_weights(self, depth: torch.Tensor, variance: torch.Tensor) -> torch.Tensor:
