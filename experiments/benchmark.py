@@ -25,7 +25,7 @@ from typing import Callable
 
 import torch
 
-from nerfslam.eval.protocols import PROTOCOLS
+from nerfslam.config.schema import PROTOCOLS
 from nerfslam.mapping.nerf import hashgrid_fused
 from nerfslam.mapping.nerf.hashgrid import HashGrid
 

@@ -49,7 +49,7 @@ def test_misspelt_key_exits_nonzero_naming_key_and_suggestion(experiment, capsys
 
 
 @pytest.mark.parametrize("override", ["mapper.voxels=4", "trainer.max_steps=-1", "dataset.stride=0",
-                                      "tracker.window=0", "dataset.fx=500"])
+                                      "tracker.window=0", "dataset.fx=500", "eval.protocols=[novel]"])
 def test_a_value_a_component_would_refuse_fails_the_dry_run(override, capsys, tmp_path):
     """Range checks run when the config is made, so --dry-run catches them, naming the key
     (``dataset.fx`` alone: explicit intrinsics come in fours)."""

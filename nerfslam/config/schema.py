@@ -38,6 +38,11 @@ class TrainerConfig:
                 raise ConfigError(f"trainer.{key}: must be non-negative, got {getattr(self, key)!r}")
 
 
+PROTOCOLS = ("train_views", "held_out", "novel_views")
+"""The evaluation protocols (:mod:`nerfslam.eval.protocols`), in table order; ``results.json``
+holds one section of metrics per protocol a run scored."""
+
+
 @dataclasses.dataclass
 class EvalConfig:
     """Which views are rendered and compared to ground truth, and at what resolution."""
@@ -63,6 +68,16 @@ class EvalConfig:
     mesh_resolution: int = 256
     """Voxels along the longest side of the scene box when a NeRF is meshed (the fusion mappers'
     meshes keep their own grid)."""
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.protocols if p not in PROTOCOLS]
+        if unknown:
+            raise ConfigError(f"eval.protocols: unknown protocol {unknown[0]!r}; known: {', '.join(PROTOCOLS)}")
+        for key in ("width", "height", "held_out_stride", "max_views", "schedule_views"):
+            if not getattr(self, key) >= 0:
+                raise ConfigError(f"eval.{key}: must be non-negative, got {getattr(self, key)!r}")
+        if not self.mesh_resolution >= 8:
+            raise ConfigError(f"eval.mesh_resolution: must be at least 8, got {self.mesh_resolution!r}")
 
 
 @dataclasses.dataclass

@@ -11,9 +11,8 @@ import sys
 import time
 from typing import Any, TextIO
 
-from nerfslam.config.schema import TrainerConfig
+from nerfslam.config.schema import PROTOCOLS, TrainerConfig
 from nerfslam.engine.callbacks import Callback, RunState
-from nerfslam.eval.protocols import PROTOCOLS
 from nerfslam.tracking.packet import KeyframePacket
 
 log = logging.getLogger(__name__)

@@ -36,7 +36,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-PROTOCOLS = ("train_views", "held_out", "novel_views")
 
 
 def spread(items: list[int], count: int) -> list[int]:
@@ -57,9 +56,6 @@ class Evaluator:
     """
 
     def __init__(self, sequence: Sequence, config: EvalConfig, device: torch.device | str = "cpu"):
-        unknown = set(config.protocols) - set(PROTOCOLS)
-        if unknown:
-            raise ValueError(f"eval.protocols: unknown protocol {sorted(unknown)[0]!r}; known: {', '.join(PROTOCOLS)}")
         self.sequence = sequence
         self.config = config
         self.device = torch.device(device)

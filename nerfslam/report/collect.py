@@ -18,10 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from nerfslam.config.schema import PROTOCOLS
 from nerfslam.engine.run_folder import FAILED_ATTEMPT
-
-PROTOCOLS = ("train_views", "held_out", "novel_views")
-"""Evaluation protocols in ``results.json["metrics"]``, in table order (README, "Evaluation protocols")."""
 
 IMAGE_METRICS = ("psnr", "ssim", "depth_l1_cm", "depth_l1_covered_cm", "depth_coverage")
 """Per-protocol metrics of ``results.json["metrics"][protocol]``."""
