@@ -37,6 +37,15 @@ class Sim3:
         return cls(1.0, torch.eye(3, dtype=torch.float64, device=device),
                    torch.zeros(3, dtype=torch.float64, device=device))
 
+    @classmethod
+    def from_matrix(cls, m: torch.Tensor) -> Sim3:
+        """The transform of a homogeneous ``(4, 4)`` matrix ``[[s R, t], [0, 1]]`` (:meth:`matrix`'s inverse)."""
+        m = m.to(torch.float64)
+        scale = float(torch.linalg.det(m[:3, :3]) ** (1.0 / 3.0))
+        if not scale > 0:
+            raise ValueError(f"Sim3.from_matrix: the linear part has determinant <= 0 (scale {scale})")
+        return cls(scale, m[:3, :3] / scale, m[:3, 3].clone())
+
     def matrix(self) -> torch.Tensor:
         """Homogeneous ``(4, 4)`` float64 matrix ``[[s R, t], [0, 1]]``."""
         m = torch.eye(4, dtype=torch.float64, device=self.rotation.device)

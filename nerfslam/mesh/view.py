@@ -17,11 +17,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 import trimesh
 
 from nerfslam.atomic import atomic_write
-from nerfslam.geometry.camera import Intrinsics
+from nerfslam.geometry.align import Sim3
 from nerfslam.mesh.export import MESH_FILE, export_run, saved_keyframes
+from nerfslam.viz.camera_lines import frustum_segments, image_corners, polyline_segments
 
 HTML_FILE = "view.html"
 PNG_FILE = "view.png"
@@ -39,26 +41,6 @@ FRUSTUM_SIZE = 0.035
 
 def _b64(array: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(array).tobytes()).decode("ascii")
-
-
-def frustum_segments(c2w: np.ndarray, intrinsics: Intrinsics, size: float) -> np.ndarray:
-    """``(K * 16, 3)`` endpoints of 8 segments per camera of ``c2w (K, 4, 4)``: apex to the image
-    corners at depth ``size``, and the image rectangle."""
-    w, h = intrinsics.width, intrinsics.height
-    corners = np.array([[(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, 1.0]
-                        for u, v in ((0, 0), (w, 0), (w, h), (0, h))]) * size
-    segments = []
-    for pose in c2w:
-        world = corners @ pose[:3, :3].T + pose[:3, 3]
-        for i in range(4):
-            segments += [pose[:3, 3], world[i], world[i], world[(i + 1) % 4]]
-    return np.asarray(segments, dtype=np.float64).reshape(-1, 3)
-
-
-def polyline_segments(points: np.ndarray) -> np.ndarray:
-    """``(2 (N - 1), 3)`` endpoints of the segments joining consecutive ``points (N, 3)``."""
-    points = points[np.isfinite(points).all(axis=1)]
-    return np.repeat(points, 2, axis=0)[1:-1] if len(points) > 1 else np.empty((0, 3))
 
 
 def viewpoint(mesh: trimesh.Trimesh, c2w: np.ndarray) -> dict:
@@ -171,15 +153,11 @@ def run_scene(run_dir: Path, resolution: int | None = None) -> RunScene:
     _, poses = saved_keyframes(run_dir, np.asarray(sequence.timestamps))
     ground_truth = []
     if info["map_to_world_sim3"] is not None:
-        m = np.asarray(info["map_to_world_sim3"])
-        scale = np.cbrt(np.linalg.det(m[:3, :3]))
-        poses = poses.copy()
-        poses[:, :3, 3] = poses[:, :3, 3] @ m[:3, :3].T + m[:3, 3]
-        poses[:, :3, :3] = (m[:3, :3] / scale) @ poses[:, :3, :3]
+        poses = Sim3.from_matrix(torch.as_tensor(info["map_to_world_sim3"])).apply_poses(torch.as_tensor(poses)).numpy()
         ground_truth.append(("ground-truth trajectory", GROUND_TRUTH_COLOR,
                              polyline_segments(sequence.ground_truth.poses[:, :3, 3])))
     view = viewpoint(mesh, poses)
-    lines = [("keyframe cameras", KEYFRAME_COLOR, frustum_segments(poses, sequence.intrinsics, FRUSTUM_SIZE * view["radius"])),
+    lines = [("keyframe cameras", KEYFRAME_COLOR, frustum_segments(poses, image_corners(sequence.intrinsics, FRUSTUM_SIZE * view["radius"]))),
              ("estimated keyframe trajectory", ESTIMATE_COLOR, polyline_segments(poses[:, :3, 3])), *ground_truth]
     subtitle = f"{len(mesh.faces):,} triangles, {info['frame']} frame, {info['units']}; {len(poses)} keyframes"
     return RunScene(mesh, lines, view, f"{run_label(run_dir)} ({sequence.name})", subtitle)

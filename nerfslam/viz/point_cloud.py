@@ -10,6 +10,7 @@ import numpy as np
 from PIL import Image
 
 from nerfslam.atomic import atomic_write
+from nerfslam.viz.camera_lines import frustum_segments, polyline_segments
 
 
 def point_cloud_image(points: np.ndarray, colours: np.ndarray, cameras: np.ndarray | None = None,
@@ -38,13 +39,9 @@ def point_cloud_image(points: np.ndarray, colours: np.ndarray, cameras: np.ndarr
         if cameras is not None and len(cameras):
             scale = 0.05 * float(np.ptp(focus, axis=0).max()) if len(focus) else 0.1
             corners = np.array([[-1, -0.75, 1.2], [1, -0.75, 1.2], [1, 0.75, 1.2], [-1, 0.75, 1.2]]) * scale
-            for pose in cameras:
-                tips = corners @ pose[:3, :3].T + pose[:3, 3]
-                lines = [np.stack([pose[:3, 3], tip]) for tip in tips] + [np.stack([tips[k], tips[(k + 1) % 4]]) for k in range(4)]
-                for segment in lines:
-                    plotter.add_lines(segment, color="red", width=2)
+            plotter.add_lines(frustum_segments(cameras, corners), color="red", width=2)
             if len(cameras) > 1:
-                plotter.add_lines(np.repeat(cameras[:, :3, 3], 2, axis=0)[1:-1], color="black", width=2)
+                plotter.add_lines(polyline_segments(cameras[:, :3, 3]), color="black", width=2)
         bounds = None
         if len(focus):
             lo, hi = focus.min(axis=0), focus.max(axis=0)

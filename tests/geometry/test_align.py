@@ -141,3 +141,14 @@ def test_align_poses_recovers_a_known_sim3_even_on_a_straight_trajectory():
     torch.testing.assert_close(single.apply_poses(src[:1]), dst[:1], atol=1e-12, rtol=0)
     with pytest.raises(ValueError, match="align_poses expects"):
         align_poses(src[:, :3], dst[:, :3])
+
+
+def test_a_sim3_survives_its_matrix():
+    rotation = so3_exp(torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64))
+    sim3 = Sim3(0.37, rotation, torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+    back = Sim3.from_matrix(sim3.matrix())
+    assert back.scale == pytest.approx(0.37, rel=1e-12)
+    torch.testing.assert_close(back.rotation, rotation)
+    torch.testing.assert_close(back.translation, sim3.translation)
+    with pytest.raises(ValueError, match="determinant"):
+        Sim3.from_matrix(torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0], dtype=torch.float64)))
