@@ -11,7 +11,7 @@ description: NeRF mapping without depth, with raw depth and with covariance-weig
 dataset: {name: synthetic, scene: diorama, frames: 200, width: 320, height: 240}
 tracker: {name: oracle, poses: gt, depth: noisy}
 mapper: {name: nerf, depth_guided: false, refine_poses: false}
-trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 20, eval_every_steps: 0}
+trainer: {max_steps: 100000, max_time_s: 120, mode: offline, eval_every_s: 20, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
 log: {tensorboard: false, save_keyframes: true, snapshot_times_s: [120]}   # Fig. 6
 sweep:

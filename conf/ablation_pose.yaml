@@ -10,7 +10,7 @@ description: Ground-truth vs noisy poses, with and without ground-truth depth (p
 dataset: {name: synthetic, scene: diorama, frames: 200, width: 320, height: 240}
 tracker: {name: oracle, poses: gt, depth: gt}
 mapper: {name: nerf, depth_loss: weighted, depth_guided: false, refine_poses: false}
-trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 20, eval_every_steps: 0}
+trainer: {max_steps: 100000, max_time_s: 120, mode: offline, eval_every_s: 20, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
 log: {tensorboard: false, snapshot_times_s: [60]}   # Fig. 5: the renders after 60 s
 sweep:

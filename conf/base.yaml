@@ -15,6 +15,7 @@ mapper:
 trainer:
   max_steps: 1000
   max_time_s: 120
+  mode: interleaved        # offline | interleaved | concurrent (see nerfslam/engine/trainer.py)
   frames_per_step: 1
   eval_every_s: 10
 eval:

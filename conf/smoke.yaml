@@ -7,7 +7,7 @@ description: Install check - TSDF-Fusion vs sigma-Fusion on a small synthetic sc
 dataset: {name: synthetic, scene: diorama, frames: 40, width: 160, height: 120, supersample: 2}
 tracker: {name: oracle, poses: gt, depth: noisy}
 mapper: {name: tsdf, voxels: 96, truncation_voxels: 4}
-trainer: {max_steps: 200, max_time_s: 0, frames_per_step: 0, eval_every_s: 0, eval_every_steps: 0}
+trainer: {max_steps: 200, max_time_s: 0, mode: offline, eval_every_s: 0, eval_every_steps: 0}
 eval: {held_out_stride: 4, max_views: 6}
 log: {tensorboard: false}
 sweep:

@@ -7,7 +7,7 @@ description: TSDF-Fusion vs sigma-Fusion on noisy oracle depth (Table 1 layout)
 dataset: {name: synthetic, frames: 200, width: 320, height: 240}
 tracker: {name: oracle, poses: gt, depth: noisy}
 mapper: {name: tsdf, voxels: 256}
-trainer: {max_steps: 1000, max_time_s: 0, frames_per_step: 0, eval_every_s: 0, eval_every_steps: 0}
+trainer: {max_steps: 1000, max_time_s: 0, mode: offline, eval_every_s: 0, eval_every_steps: 0}
 eval: {held_out_stride: 10, max_views: 10}
 log: {tensorboard: false, save_keyframes: true}   # what Fig. 1 needs
 sweep:

@@ -9,7 +9,7 @@ dataset: {name: synthetic, frames: 200, width: 320, height: 240}
 tracker: {name: dense_ba}
 covariance: {name: marginal}
 mapper: {name: nerf, depth_loss: weighted, refine_poses: true}
-trainer: {max_steps: 100000, max_time_s: 120, frames_per_step: 0, eval_every_s: 60, eval_every_steps: 0}
+trainer: {max_steps: 100000, max_time_s: 120, mode: offline, eval_every_s: 60, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
 log: {tensorboard: false, save_keyframes: true, snapshot_times_s: [60]}   # what Fig. 1 and 5 need
 sweep:

@@ -17,7 +17,7 @@ name: tiny_figures
 dataset: {{name: synthetic, scene: diorama, frames: 24, width: 64, height: 48, supersample: 1, cache_dir: {cache}}}
 tracker: {{name: oracle, poses: gt, depth: noisy}}
 mapper: {{name: tsdf, voxels: 48}}
-trainer: {{max_steps: 10, max_time_s: 0, frames_per_step: 0, eval_every_s: 0, eval_every_steps: 5, progress: false}}
+trainer: {{max_steps: 10, max_time_s: 0, mode: offline, eval_every_s: 0, eval_every_steps: 5, progress: false}}
 eval: {{held_out_stride: 4, max_views: 2, schedule_views: 1}}
 log: {{tensorboard: false, snapshot_times_s: [0.0], save_keyframes: true, save_mesh: true}}
 sweep:

@@ -115,23 +115,25 @@ def test_swap_cut_between_its_two_renames_is_repaired(experiment, tmp_path):
     assert "skip no-depth (no depth): finished" in lines and finished(out) == before
 
 
-def test_sweep_killed_with_sigkill_resumes_and_a_killed_rerun_loses_nothing(experiment, tmp_path):
+@pytest.mark.parametrize("mode", ["interleaved", "concurrent"])
+def test_sweep_killed_with_sigkill_resumes_and_a_killed_rerun_loses_nothing(experiment, tmp_path, mode):
     out = tmp_path / "out"
-    process = start_sweep(experiment, *SLOW, "--out", out)
+    slow = [*SLOW, f"trainer.mode={mode}"]
+    process = start_sweep(experiment, *slow, "--out", out)
     wait_for(out / "runs" / "no-depth" / "results.json")
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     time.sleep(0.5)  # the run process dies with its parent (PR_SET_PDEATHSIG)
     before = finished(out)
     assert "no-depth" in before and "weighted-depth" not in before
-    result = nerfslam_exp(experiment, *SLOW, "--out", out)
+    result = nerfslam_exp(experiment, *slow, "--out", out)
     assert result.returncode == 0, result.stderr
     for run_id in before:
         assert f"skip {run_id}" in result.stdout
     done = finished(out)
     assert {k: done[k] for k in before} == before and len(done) == 3
     # A forced rerun killed mid-way: the finished runs are all still there.
-    process = start_sweep(experiment, *SLOW, "--out", out, "--force")
+    process = start_sweep(experiment, *slow, "--out", out, "--force")
     wait_for(out / "runs" / ".no-depth.partial" / "log.txt")
     os.kill(process.pid, signal.SIGKILL)
     process.wait()

@@ -90,9 +90,12 @@ class ToySequence:
         time.sleep(self.config.sleep_s)
         return Frame(i, float(self.timestamps[i]), self._rgb, self.ground_truth.depth(i), self.ground_truth.poses[i], self.intrinsics)
 
+    def observation(self, i: int) -> Frame:
+        return self[i].observation()
+
     def observations(self):
         for i in range(len(self)):
-            yield self[i].observation()
+            yield self.observation(i)
 
 
 @dataclasses.dataclass
@@ -102,6 +105,8 @@ class ToyTrackerConfig(ComponentConfig):
     mirror: bool = False
     """Report the camera centres mirrored through the origin (orientations kept), as a monocular
     start that chose the wrong decomposition would: no Sim(3) aligns them with the orientations."""
+    fail_at: int = -1
+    """Raise when tracking this frame (-1: never), to test failure handling."""
 
 
 @register("tracker", "toy", ToyTrackerConfig)
@@ -115,6 +120,8 @@ class ToyTracker:
 
     def track(self, frame: Frame) -> KeyframePacket | None:
         assert frame.depth is None and frame.c2w is None, "a tracker must not see ground truth"
+        if frame.index == self.config.fail_at:
+            raise RuntimeError(f"toy tracker: broken on purpose at frame {frame.index}")
         if frame.index % self.config.every:
             return None
         self.ids.append(frame.index)
@@ -145,6 +152,10 @@ class ToyMapperConfig(ComponentConfig):
     """Kill the whole process with os._exit at this step (-1: never), to test crash isolation."""
     render_fails_at_step: int = -1
     """Renders raise while the mapper has taken this many steps (-1: never), to test evaluation failures."""
+    fails_at_step: int = -1
+    """This step raises (-1: never), to test failure handling."""
+    step_s: float = 0.0
+    """Seconds each step sleeps: a slow mapper."""
 
 
 @register("mapper", "toy", ToyMapperConfig)
@@ -165,6 +176,9 @@ class ToyMapper:
         self.steps += 1
         if self.steps == self.config.crash_step:
             os._exit(3)
+        if self.steps == self.config.fails_at_step:
+            raise RuntimeError(f"toy mapper: broken on purpose at step {self.steps}")
+        time.sleep(self.config.step_s)
         target = self.packet.images.mean(0)
         self.estimate += self.config.rate * (target - self.estimate)
         return {"loss": float((target - self.estimate).abs().mean())}

@@ -16,15 +16,27 @@ from nerfslam.config.errors import ConfigError
 
 @dataclasses.dataclass
 class TrainerConfig:
-    """The run loop: how frames reach the tracker and how long the mapper works."""
+    """The run loop: how frames reach the tracker and how long the mapper works (see
+    :mod:`nerfslam.engine.trainer` for the three modes)."""
 
+    mode: Literal["offline", "interleaved", "concurrent"] = "interleaved"
+    """``offline``: the whole sequence is tracked before mapping starts.  ``interleaved``:
+    ``frames_per_step`` frames, then one mapper step, in one thread.  ``concurrent``: the tracker runs
+    in a thread of its own and the mapper trains on what has arrived, as in the paper's system."""
     max_steps: int = 1000
-    """Mapper steps at most (after the last frame was tracked, the run stops at either budget)."""
+    """Mapper steps at most.  Offline and interleaved: the run stops at the first budget spent once the
+    last frame is tracked.  Concurrent: a cap on all steps, during tracking included."""
     max_time_s: float = 0.0
-    """Mapping-time budget in seconds, excluding evaluation; 0 = no time limit."""
+    """Mapping-time budget in seconds, excluding evaluation.  Offline and interleaved: of all mapping,
+    0 = no time limit.  Concurrent: of mapping after the last frame, 0 = stop with the tracker."""
     frames_per_step: int = 1
-    """Frames fed to the tracker before each mapper step (tracking and mapping interleave as in the
-    real-time system); 0 tracks the whole sequence before mapping starts."""
+    """Interleaved mode: frames fed to the tracker before each mapper step."""
+    realtime: bool = False
+    """Frames arrive at the sequence's own rate (its timestamps) instead of as fast as the tracker
+    takes them; interleaved and concurrent modes only."""
+    realtime_policy: Literal["queue", "drop"] = "queue"
+    """When the tracker falls behind real time: ``queue`` tracks every frame, late (latency grows);
+    ``drop`` skips to the newest frame that has arrived (``timing.frames_dropped`` counts the rest)."""
     eval_every_steps: int = 0
     """Evaluate every this many mapper steps (0 = off); the end of a run always evaluates."""
     eval_every_s: float = 0.0
@@ -33,9 +45,15 @@ class TrainerConfig:
     """Show a live progress line when stderr is a terminal (never under CI)."""
 
     def __post_init__(self) -> None:
-        for key in ("max_steps", "max_time_s", "frames_per_step", "eval_every_steps", "eval_every_s"):
+        for key in ("max_steps", "max_time_s", "eval_every_steps", "eval_every_s"):
             if not getattr(self, key) >= 0:
                 raise ConfigError(f"trainer.{key}: must be non-negative, got {getattr(self, key)!r}")
+        if not self.frames_per_step >= 1:
+            raise ConfigError(f"trainer.frames_per_step: must be at least 1, got {self.frames_per_step!r} "
+                              "(to track the whole sequence before mapping, set trainer.mode: offline)")
+        if self.realtime and self.mode == "offline":
+            raise ConfigError("trainer.realtime: needs trainer.mode interleaved or concurrent (offline tracks "
+                              "every frame before mapping starts)")
 
 
 PROTOCOLS = ("train_views", "held_out", "novel_views")
@@ -113,7 +131,8 @@ class RunConfig:
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where tensors live: ``auto`` picks CUDA when present."""
     threads: int = 0
-    """torch intra-op threads (0 = torch's default)."""
+    """Threads for torch's and OpenCV's operations (0 = their defaults; in ``trainer.mode: concurrent``,
+    1, so that the tracker and the mapper each take one core; N gives each of them N)."""
     plugins: list[str] = dataclasses.field(default_factory=list)
     """Modules imported before the config is validated, so that the components they register can be
     named (e.g. ``[my_lab.trackers]``); they must be importable (installed or on PYTHONPATH)."""

@@ -240,10 +240,14 @@ class Sequence:
         for i in range(len(self)):
             yield self._frame(i, with_ground_truth=True)
 
+    def observation(self, i: int) -> Frame:
+        """Selected frame ``i`` as a tracker may see it: image, time and intrinsics only."""
+        return self._frame(self._index(i), with_ground_truth=False)
+
     def observations(self) -> Iterator[Frame]:
-        """The frames as a tracker may see them: image, time and intrinsics only."""
+        """The frames as a tracker may see them, in order."""
         for i in range(len(self)):
-            yield self._frame(i, with_ground_truth=False)
+            yield self.observation(i)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, {len(self)} frames, {self.intrinsics.width}x{self.intrinsics.height})"

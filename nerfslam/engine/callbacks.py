@@ -23,13 +23,28 @@ class RunState:
     """Mapper steps taken."""
     mapping_s: float = 0.0
     """Seconds spent in mapper steps (evaluation excluded)."""
+    mode: str = "interleaved"
+    """``trainer.mode`` of the run."""
+    started_s: float = 0.0
+    """``time.perf_counter`` at the run's start."""
     tracking_s: float = 0.0
+    """Seconds inside the tracker."""
+    tracking_started_s: float | None = None
+    """When the first frame arrived (``time.perf_counter`` seconds)."""
+    tracking_wall_s: float = 0.0
+    """First frame's arrival to the tracker's finish (set when tracking is done)."""
     frames_tracked: int = 0
+    frames_dropped: int = 0
+    """Frames a real-time replay skipped (``trainer.realtime_policy: drop``)."""
     frame_count: int = 0
     keyframes: int = 0
     keyframe_ids: set[int] = dataclasses.field(default_factory=set)
     packets: int = 0
     tracking_done: bool = False
+    steps_at_tracking_end: int = 0
+    mapping_s_at_tracking_end: float = 0.0
+    keyframe_latencies_s: list[float] = dataclasses.field(default_factory=list)
+    """Per keyframe: its frame's arrival to the end of the first mapper step that used it."""
     last_stats: dict[str, float] = dataclasses.field(default_factory=dict)
     last_metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
     """The last evaluation that succeeded."""

@@ -19,10 +19,12 @@ log = logging.getLogger(__name__)
 
 CSV_COLUMNS = (
     "Iter", "Dt", "PSNR", "L1", "SSIM", "HeldOut_PSNR", "HeldOut_L1", "HeldOut_SSIM",
-    "Novel_PSNR", "Novel_L1", "Novel_SSIM", "ATE_cm", "Keyframes", "Frames", "Loss", "EvalError",
+    "Novel_PSNR", "Novel_L1", "Novel_SSIM", "ATE_cm", "Keyframes", "Frames", "Loss", "Wall", "EvalError",
 )
 """``Iter,Dt,PSNR,L1`` first (the names of NeRF-SLAM's convergence CSVs; train-view PSNR [dB] and
-Depth L1 [cm], Dt the mapping seconds excluding evaluation), then the rest."""
+Depth L1 [cm], Dt the mapping seconds excluding evaluation), then the rest; ``Frames`` the frames
+tracked by then and ``Wall`` the seconds since the run started (a concurrent run maps while it
+tracks)."""
 
 
 def _value(metrics: dict[str, Any], protocol: str, key: str) -> Any:
@@ -47,6 +49,7 @@ def csv_row(state: RunState, metrics: dict[str, Any]) -> dict[str, Any]:
         "Keyframes": state.keyframes,
         "Frames": state.frames_tracked,
         "Loss": state.last_stats.get("loss", ""),
+        "Wall": round(time.perf_counter() - state.started_s, 2) if state.started_s else "",
         "EvalError": metrics.get("evaluation_error", ""),
     }
 
@@ -134,6 +137,9 @@ class ProgressLine(Callback):
         tracking = 0.0
         if not state.tracking_done:
             tracking = (state.frame_count - state.frames_tracked) * state.tracking_s / state.frames_tracked
+        if cfg.mode == "concurrent":  # mapping beside the tracker, then max_time_s after it
+            after = state.mapping_s - state.mapping_s_at_tracking_end if state.tracking_done else 0.0
+            return tracking + max(0.0, cfg.max_time_s - after)
         mapping = [max(0.0, cfg.max_time_s - state.mapping_s)] if cfg.max_time_s > 0 else []
         if state.step > 0:
             mapping.append(max(0, cfg.max_steps - state.step) * state.mapping_s / state.step)

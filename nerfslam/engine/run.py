@@ -20,6 +20,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from omegaconf import OmegaConf
@@ -33,7 +34,7 @@ from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine import run_folder
 from nerfslam.engine.loggers import CSVLogger, ProgressLine, TensorBoardLogger, TextLog
 from nerfslam.engine.snapshots import Snapshots
-from nerfslam.engine.trainer import Trainer
+from nerfslam.engine.trainer import Trainer, timing
 from nerfslam.eval.protocols import Evaluator
 from nerfslam.eval.tracker_depth import TrackerDepthCollector, tracker_depth_metrics
 from nerfslam.mesh.export import MESH_FILE, finish_run_mesh
@@ -47,6 +48,16 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def set_threads(threads: int) -> None:
+    """Threads per compute thread of the run, for torch's intra-op pool (the hash-grid kernel follows
+    it) and OpenCV's (the tracker's flow); 0 leaves both at their defaults.  A concurrent run's
+    tracker and mapper each run their operations on this many threads (one each by default, so that
+    each has a core of its own on two)."""
+    if threads > 0:
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+
+
 def resolve_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("device: cuda was asked for but torch sees no CUDA device")
@@ -54,7 +65,6 @@ def resolve_device(name: str) -> torch.device:
 
 
 def versions() -> dict[str, str]:
-    import cv2
     import skimage
 
     return {
@@ -93,8 +103,7 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         cfg = spec.config
         atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config_dict(cfg))))
         seed_everything(cfg.seed)
-        if cfg.threads > 0:
-            torch.set_num_threads(cfg.threads)
+        set_threads(cfg.threads or (1 if cfg.trainer.mode == "concurrent" else 0))
         device = resolve_device(cfg.device)
         log.info("run %s on %s, config hash %s", spec.run_id, device, spec.config_hash)
         progress = (ProgressLine(cfg.trainer, spec.label, run_index, run_count)
@@ -122,7 +131,8 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             callbacks.append(Snapshots(mapper, evaluator, cfg.log.snapshot_frames, cfg.log.snapshot_times_s,
                                        cfg.log.save_keyframes))
         callbacks.extend(extra_callbacks)
-        state = RunState(run_dir=run_dir, run_id=spec.run_id, label=spec.label, run_index=run_index, run_count=run_count)
+        state = RunState(run_dir=run_dir, run_id=spec.run_id, label=spec.label, run_index=run_index,
+                         run_count=run_count, mode=cfg.trainer.mode, started_s=wall_start)
         metrics = Trainer(cfg.trainer, callbacks).fit(state, sequence, tracker, mapper, evaluator)
 
         # The tracker's own trajectory and depths, before any refinement by the mapper.
@@ -140,12 +150,11 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         _write_trajectory(run_dir / "trajectory.txt", sequence, *mapper.keyframe_poses())
         results = {
             "run_id": spec.run_id, "variant": spec.label, "sweep_index": spec.sweep_index, "grid": spec.grid,
-            "scene": sequence.name, "experiment": cfg.name, "config_hash": spec.config_hash,
+            "scene": sequence.name, "experiment": cfg.name, "config_hash": spec.config_hash, "mode": cfg.trainer.mode,
             "status": "ok" if state.final_evaluation_error is None else "partial",
             "metrics": metrics,
             "steps": state.step, "keyframes": state.keyframes, "frames": state.frames_tracked,
-            "timing": {"tracking_s": state.tracking_s, "mapping_s": state.mapping_s,
-                       "wall_s": time.perf_counter() - wall_start},
+            "timing": timing(state, time.perf_counter() - wall_start),
             "peak_rss_mb": peak_rss_mb(), "device": str(device), "versions": versions(),
             "hardware": hardware.describe(device, getattr(mapper, "mlp_precision", None)),
         }

@@ -66,7 +66,11 @@ def test_run_folder_contents_and_hooks(experiment, tmp_path):
     assert set(held["frames"]).isdisjoint(train["frames"]) and len(held["frames"]) == 8
     assert train["depth_l1_cm"] == pytest.approx(0.0, abs=1e-4)
     assert results["metrics"]["ate_rmse_cm"] == pytest.approx(0.0, abs=1e-4)
-    assert set(results["timing"]) == {"tracking_s", "mapping_s", "wall_s"} and results["peak_rss_mb"] > 0
+    assert results["mode"] == "interleaved" and results["peak_rss_mb"] > 0
+    timing = results["timing"]
+    assert timing["frames_dropped"] == 0 and timing["tracking_fps"] > 0
+    # interleaved, one frame per step: every keyframe is used by the step right after its frame
+    assert 0 < timing["keyframe_latency_s"]["median"] <= timing["keyframe_latency_s"]["max"] < timing["wall_s"]
     # hooks: start, 4 keyframes, evaluations every 5 steps and at the end, end
     assert recorder.calls[0] == "start" and recorder.calls[-1] == "end"
     assert recorder.calls.count("keyframe") == 4

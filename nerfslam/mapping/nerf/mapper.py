@@ -124,7 +124,7 @@ class NeRFMapperConfig(ComponentConfig):
     bounds_padding: float = 0.05
     """The scene box (given, or derived from the keyframes at the first step) is padded by this
     fraction of its extent on each side, so that surfaces on its faces lie inside the field.  When
-    mapping starts after the first keyframes only (``trainer.frames_per_step > 0``), a larger value
+    mapping starts after the first keyframes only (``trainer.mode`` interleaved or concurrent), a larger value
     leaves room for what later keyframes see."""
     occupancy_resolution: int = 64
     """Occupancy-grid cells along each axis."""
