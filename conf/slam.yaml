@@ -13,6 +13,6 @@ covariance: {name: marginal}
 # mapper trains for max_time_s more seconds.  Replay a recording at its own rate with
 # trainer.realtime=true (trainer.realtime_policy: queue or drop).
 mapper: {name: nerf, depth_loss: weighted, refine_poses: true, bounds_padding: 0.5}
-trainer: {mode: concurrent, max_steps: 100000, max_time_s: 120, eval_every_s: 20, eval_every_steps: 0}
+trainer: {mode: concurrent, max_steps: 100000, max_time_s: 120, eval_every_s: 40, eval_every_steps: 0}
 eval: {held_out_stride: 5, max_views: 8, schedule_views: 2}
 log: {tensorboard: true}

@@ -59,6 +59,9 @@ class Callback:
 
     def on_keyframe(self, state: RunState, packet: KeyframePacket) -> None: ...
 
+    def on_tracking_end(self, state: RunState) -> None:
+        """After the tracker's ``finish()`` was received (the timing fields of ``state`` are set)."""
+
     def on_step_end(self, state: RunState, stats: dict[str, float]) -> None: ...
 
     def on_evaluate(self, state: RunState, metrics: dict[str, Any]) -> None: ...

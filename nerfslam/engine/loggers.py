@@ -197,6 +197,12 @@ class TextLog(Callback):
     def on_keyframe(self, state: RunState, packet: KeyframePacket) -> None:
         log.debug("keyframe %d at frame %d (window of %d)", state.keyframes, int(packet.frame_ids[-1]), len(packet))
 
+    def on_tracking_end(self, state: RunState) -> None:
+        log.info("tracking done: %d frames in %.1f s of wall time (%.1f frames/s; %.1f s in the tracker), "
+                 "%d keyframes, %d mapper steps so far, %d frames dropped", state.frames_tracked,
+                 state.tracking_wall_s, state.frames_tracked / max(state.tracking_wall_s, 1e-9), state.tracking_s,
+                 state.keyframes, state.step, state.frames_dropped)
+
     def on_evaluate(self, state: RunState, metrics: dict[str, Any]) -> None:
         row = csv_row(state, metrics)
         log.info("eval at step %d (%.1f s mapping): PSNR %s dB, L1 %s cm, held-out PSNR %s dB",

@@ -52,10 +52,21 @@ def set_threads(threads: int) -> None:
     """Threads per compute thread of the run, for torch's intra-op pool (the hash-grid kernel follows
     it) and OpenCV's (the tracker's flow); 0 leaves both at their defaults.  A concurrent run's
     tracker and mapper each run their operations on this many threads (one each by default, so that
-    each has a core of its own on two)."""
+    each has a core of its own on two), and the mapper gets them all back once tracking is done
+    (:class:`ThreadsBackAfterTracking`)."""
     if threads > 0:
         torch.set_num_threads(threads)
         cv2.setNumThreads(threads)
+
+
+class ThreadsBackAfterTracking(Callback):
+    """Concurrent mode: once the tracker is done, the mapper's operations run on ``threads`` again."""
+
+    def __init__(self, threads: int):
+        self.threads = threads
+
+    def on_tracking_end(self, state: RunState) -> None:
+        torch.set_num_threads(self.threads)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -103,7 +114,9 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         cfg = spec.config
         atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config_dict(cfg))))
         seed_everything(cfg.seed)
-        set_threads(cfg.threads or (1 if cfg.trainer.mode == "concurrent" else 0))
+        concurrent = cfg.trainer.mode == "concurrent"
+        threads_after_tracking = cfg.threads or torch.get_num_threads()
+        set_threads(cfg.threads or (1 if concurrent else 0))
         device = resolve_device(cfg.device)
         log.info("run %s on %s, config hash %s", spec.run_id, device, spec.config_hash)
         progress = (ProgressLine(cfg.trainer, spec.label, run_index, run_count)
@@ -123,6 +136,8 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
 
         depth_collector = TrackerDepthCollector()
         callbacks: list[Callback] = [TextLog(), CSVLogger(), depth_collector]
+        if concurrent:
+            callbacks.append(ThreadsBackAfterTracking(threads_after_tracking))
         if cfg.log.tensorboard and TensorBoardLogger.available():
             callbacks.append(TensorBoardLogger())
         if progress is not None:

@@ -150,6 +150,7 @@ class Trainer:
             state.tracking_wall_s = event.done_s - state.tracking_started_s
             state.steps_at_tracking_end = state.step
             state.mapping_s_at_tracking_end = state.mapping_s
+            self._call("on_tracking_end", state)
 
     def _deliver(self, state: RunState, mapper: Mapper, packet: KeyframePacket) -> None:
         mapper.add_packet(packet)

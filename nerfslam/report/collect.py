@@ -60,6 +60,8 @@ class RunResult:
         tracker_ate_rmse_cm: the tracker's own keyframe ATE, before any refinement by the mapper.
         sim3_scale: the scale of the Sim(3) that aligned the map to ground truth (1 for metric maps).
         views: ``{protocol: views scored}``.
+        mode: ``trainer.mode`` of the run (offline, interleaved, concurrent), when recorded.
+        timing: the run's ``results.json["timing"]`` block (see :func:`nerfslam.engine.trainer.timing`).
     """
 
     run_id: str
@@ -75,6 +77,8 @@ class RunResult:
     tracker_ate_rmse_cm: float | None = None
     sim3_scale: float | None = None
     views: dict[str, int] = dataclasses.field(default_factory=dict)
+    mode: str | None = None
+    timing: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass
@@ -193,6 +197,8 @@ def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
         tracker_ate_rmse_cm=_number(data["metrics"].get("tracker_ate_rmse_cm")),
         sim3_scale=_number(data["metrics"].get("sim3_scale")),
         views={p: len(b.get("frames") or []) for p in PROTOCOLS if isinstance(b := data["metrics"].get(p), dict)},
+        mode=data.get("mode"),
+        timing=timing if isinstance(timing, dict) else {},
     )
 
 

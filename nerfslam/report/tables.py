@@ -15,6 +15,7 @@ import dataclasses
 import io
 import math
 import re
+from typing import Any
 
 from nerfslam.report.collect import IMAGE_METRICS, MESH, MESH_METRICS, PROTOCOLS, SECTIONS, RunResult, Sweep
 
@@ -209,6 +210,7 @@ def to_markdown(tables: list[ProtocolTable], sweep: Sweep) -> str:
         out.append("")
     if sweep.runs:
         out += trajectory_table(sweep.runs)
+        out += timing_table(sweep.runs)
     stale = [r for r in sweep.runs if r.stale]
     if stale:
         out += ["## Stale results", "", f"Cells marked {STALE_MARK} show an earlier finished run: its rerun failed "
@@ -242,6 +244,32 @@ def trajectory_table(runs: list[RunResult]) -> list[str]:
         views = " | ".join(str(run.views[p]) if p in run.views else MISSING for p in PROTOCOLS)
         out.append(f"| {_md_escape(run.variant)} | {_md_escape(run.scene)} | {number(run.ate_rmse_cm)} | "
                    f"{number(run.tracker_ate_rmse_cm)} | {number(run.sim3_scale, 4)} | {views} |")
+    return out + [""]
+
+
+def timing_table(runs: list[RunResult]) -> list[str]:
+    """Markdown lines: per run, the mode and how tracking and mapping kept pace (see
+    :func:`nerfslam.engine.trainer.timing`); runs from before the timing block show dashes."""
+    def number(value: Any, digits: int = 1) -> str:
+        return f"{value:.{digits}f}" if isinstance(value, (int, float)) and math.isfinite(value) else MISSING
+
+    out = ["## Timing", "",
+           "Tracking fps: frames over the tracking wall time, with whatever ran beside it; mapper steps per "
+           "second of mapping (evaluation excluded) while tracking and after; keyframe latency: a keyframe's "
+           "arrival to the end of the first mapper step that used it.", "",
+           "| Method | Scene | mode | tracking fps | steps/s tracking | steps/s after | latency median [s] | "
+           "latency max [s] | frames dropped | wall [s] |",
+           "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for run in runs:
+        t = run.timing
+        rates = t.get("mapping_steps_per_s") or {}
+        latency = t.get("keyframe_latency_s") or {}
+        dropped = t.get("frames_dropped")
+        out.append(f"| {_md_escape(run.variant)} | {_md_escape(run.scene)} | {run.mode or MISSING} | "
+                   f"{number(t.get('tracking_fps'))} | {number(rates.get('during_tracking'), 2)} | "
+                   f"{number(rates.get('after_tracking'), 2)} | {number(latency.get('median'), 2)} | "
+                   f"{number(latency.get('max'), 2)} | {MISSING if dropped is None else dropped} | "
+                   f"{number(t.get('wall_s'), 0)} |")
     return out + [""]
 
 
