@@ -8,7 +8,7 @@ name: online
 description: Offline against concurrent tracking and mapping (dense BA + NeRF, weighted depth)
 sweep:
   variants:
-    offline: {trainer.mode: offline}
+    offline: {trainer.mode: offline, mapper.bounds_padding: 0.05}   # the box from every keyframe, as in the offline tables
     concurrent: {trainer.mode: concurrent}
   grid:
     dataset.scene: [diorama, office]

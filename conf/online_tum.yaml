@@ -8,7 +8,7 @@ description: Offline, concurrent and real-time concurrent runs on TUM fr3 teddy 
 dataset: {name: tum, path: ../shared/data/tum_fr3_teddy, width: 320, height: 240}
 sweep:
   variants:
-    offline: {trainer.mode: offline}
+    offline: {trainer.mode: offline, mapper.bounds_padding: 0.05}   # the box from every keyframe, as in the offline tables
     concurrent: {trainer.mode: concurrent}
     real time 30 Hz: {trainer.realtime: true, trainer.realtime_policy: drop}
     real time 15 Hz: {trainer.realtime: true, trainer.realtime_policy: drop, dataset.stride: 2}

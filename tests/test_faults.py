@@ -282,6 +282,11 @@ def test_progress_line_shows_frames_steps_metrics_and_eta_on_a_terminal_only(mon
     shown = terminal.text.split("\r")[-1]
     for part in ("run 2/3 raw depth", "frames 50/200", "steps 10", "PSNR 25.50 dB", "L1 12.3 cm", "ETA 1m35s"):
         assert part in shown
+    # concurrent: the mapping during tracking is free; 100 s of mapping follow the last frame
+    concurrent = ProgressLine(TrainerConfig(mode="concurrent", max_steps=1000, max_time_s=100), "ours", stream=terminal)
+    assert concurrent.eta_s(state) == pytest.approx(15.0 + 100.0)
+    state.tracking_done, state.mapping_s_at_tracking_end, state.mapping_s = True, 20.0, 50.0
+    assert concurrent.eta_s(state) == pytest.approx(70.0)
 
 
 def test_convergence_plot_of_a_single_evaluation_has_markers_and_an_axis_from_zero():
