@@ -109,13 +109,13 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
     run_dir = run_folder.begin(final_dir)
     handler = _attach_log(run_dir)
     wall_start = time.perf_counter()
+    threads_before = torch.get_num_threads(), cv2.getNumThreads()  # restored at the end, for the next run in this process
     failed = False
     try:
         cfg = spec.config
         atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config_dict(cfg))))
         seed_everything(cfg.seed)
         concurrent = cfg.trainer.mode == "concurrent"
-        threads_after_tracking = cfg.threads or torch.get_num_threads()
         set_threads(cfg.threads or (1 if concurrent else 0))
         device = resolve_device(cfg.device)
         log.info("run %s on %s, config hash %s", spec.run_id, device, spec.config_hash)
@@ -137,7 +137,7 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         depth_collector = TrackerDepthCollector()
         callbacks: list[Callback] = [TextLog(), CSVLogger(), depth_collector]
         if concurrent:
-            callbacks.append(ThreadsBackAfterTracking(threads_after_tracking))
+            callbacks.append(ThreadsBackAfterTracking(cfg.threads or threads_before[0]))
         if cfg.log.tensorboard and TensorBoardLogger.available():
             callbacks.append(TensorBoardLogger())
         if progress is not None:
@@ -192,6 +192,8 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         log.exception("run %s failed", spec.run_id)
         raise
     finally:
+        torch.set_num_threads(threads_before[0])
+        cv2.setNumThreads(threads_before[1])
         log.removeHandler(handler)
         handler.close()
         if failed:

@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 
 import toy_components  # noqa: F401
 from nerfslam.config import load_experiment
@@ -91,6 +92,7 @@ def test_concurrent_and_offline_runs_receive_the_same_tracker_output(tmp_path):
 ])
 def test_a_component_that_raises_in_a_concurrent_run_ends_it_with_an_error_naming_it(tmp_path, failing, words):
     raised = []
+    threads = torch.get_num_threads()
 
     def attempt():
         try:
@@ -103,6 +105,7 @@ def test_a_component_that_raises_in_a_concurrent_run_ends_it_with_an_error_namin
     attempt_thread.join(60)
     assert not attempt_thread.is_alive(), "the failed run hangs"
     assert len(raised) == 1 and words.split(":")[0] in str(raised[0])
+    assert torch.get_num_threads() == threads  # a run ran on one thread per side; the next one gets them back
     error = next((tmp_path / "out").rglob("error.txt")).read_text()
     assert words in error.strip().splitlines()[-1]
 
