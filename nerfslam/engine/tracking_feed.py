@@ -69,6 +69,7 @@ class SyncFeed:
         self.frames_per_pump = frames_per_pump
 
     def pump(self, wait: bool) -> Iterator[Tracked]:
+        """The next ``frames_per_pump`` events, tracked now (``wait`` changes nothing: they always come)."""
         return itertools.islice(self.events, self.frames_per_pump)
 
     def close(self) -> None:
