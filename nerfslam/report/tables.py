@@ -15,7 +15,6 @@ import dataclasses
 import io
 import math
 import re
-from typing import Any
 
 from nerfslam.report.collect import IMAGE_METRICS, MESH, MESH_METRICS, PROTOCOLS, SECTIONS, RunResult, Sweep
 
@@ -151,12 +150,12 @@ def build_tables(runs: list[RunResult]) -> list[ProtocolTable]:
     return tables
 
 
-def _format(value: float | None) -> str:
+def _format(value: float | None, digits: int = DECIMALS) -> str:
     if value is None:
         return MISSING
     if math.isinf(value):
         return "inf" if value > 0 else "-inf"
-    return f"{value:.{DECIMALS}f}"
+    return f"{value:.{digits}f}"
 
 
 def _averaging_note(table: ProtocolTable) -> str:
@@ -231,9 +230,6 @@ def to_markdown(tables: list[ProtocolTable], sweep: Sweep) -> str:
 def trajectory_table(runs: list[RunResult]) -> list[str]:
     """Markdown lines: per run, the keyframe ATE after the mapper (and the tracker's own), the
     Sim(3) scale that aligned the map, and how many views each protocol scored."""
-    def number(value: float | None, digits: int = DECIMALS) -> str:
-        return MISSING if value is None else f"{value:.{digits}f}"
-
     out = ["## Trajectory and views", "",
            "Keyframe ATE RMSE after Sim(3) alignment (evo's `-as`), as mapped and as tracked; the Sim(3) "
            "scale brings the map to metres; the views each protocol scored.", "",
@@ -242,17 +238,14 @@ def trajectory_table(runs: list[RunResult]) -> list[str]:
            "|---|---|---:|---:|---:|" + "---:|" * len(PROTOCOLS)]
     for run in runs:
         views = " | ".join(str(run.views[p]) if p in run.views else MISSING for p in PROTOCOLS)
-        out.append(f"| {_md_escape(run.variant)} | {_md_escape(run.scene)} | {number(run.ate_rmse_cm)} | "
-                   f"{number(run.tracker_ate_rmse_cm)} | {number(run.sim3_scale, 4)} | {views} |")
+        out.append(f"| {_md_escape(run.variant)} | {_md_escape(run.scene)} | {_format(run.ate_rmse_cm)} | "
+                   f"{_format(run.tracker_ate_rmse_cm)} | {_format(run.sim3_scale, 4)} | {views} |")
     return out + [""]
 
 
 def timing_table(runs: list[RunResult]) -> list[str]:
     """Markdown lines: per run, the mode and how tracking and mapping kept pace (see
     :func:`nerfslam.engine.trainer.timing`); runs from before the timing block show dashes."""
-    def number(value: Any, digits: int = 1) -> str:
-        return f"{value:.{digits}f}" if isinstance(value, (int, float)) and math.isfinite(value) else MISSING
-
     out = ["## Timing", "",
            "Tracking fps: frames over the tracking wall time, with whatever ran beside it; mapper steps per "
            "second of mapping (evaluation excluded) while tracking and after; keyframe latency: a keyframe's "
@@ -266,10 +259,10 @@ def timing_table(runs: list[RunResult]) -> list[str]:
         latency = t.get("keyframe_latency_s") or {}
         dropped = t.get("frames_dropped")
         out.append(f"| {_md_escape(run.variant)} | {_md_escape(run.scene)} | {run.mode or MISSING} | "
-                   f"{number(t.get('tracking_fps'))} | {number(rates.get('during_tracking'), 2)} | "
-                   f"{number(rates.get('after_tracking'), 2)} | {number(latency.get('median'), 2)} | "
-                   f"{number(latency.get('max'), 2)} | {MISSING if dropped is None else dropped} | "
-                   f"{number(t.get('wall_s'), 0)} |")
+                   f"{_format(t.get('tracking_fps'), 1)} | {_format(rates.get('during_tracking'), 2)} | "
+                   f"{_format(rates.get('after_tracking'), 2)} | {_format(latency.get('median'), 2)} | "
+                   f"{_format(latency.get('max'), 2)} | {MISSING if dropped is None else dropped} | "
+                   f"{_format(t.get('wall_s'), 0)} |")
     return out + [""]
 
 
