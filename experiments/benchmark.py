@@ -198,7 +198,7 @@ def _mapper_packet(keyframes: int = 20, width: int = 320, height: int = 240, see
 
     from nerfslam.geometry.camera import Intrinsics
     from nerfslam.geometry.lie import so3_exp
-    from nerfslam.tracking.packet import KeyframePacket
+    from nerfslam.interfaces import KeyframePacket
 
     generator = torch.Generator().manual_seed(seed)
     angles = torch.arange(keyframes) * (2 * math.pi / keyframes)
@@ -305,29 +305,28 @@ def bench_tracking(args: argparse.Namespace) -> dict:
     """Dense BA tracker frames/s with ``conf/slam.yaml``'s dataset (the default synthetic scene at
     320x240, ``--tracking-frames`` frames), tracker and covariances: flow, BA, covariances and packets
     included, frame loading not; with the ATE it reached."""
+    import dataclasses
     from pathlib import Path
 
-    from nerfslam.config.registry import build
     from nerfslam.config.sweep import load_experiment
+    from nerfslam.engine.assembly import build_tracking
+    from nerfslam.engine.frame_stream import FrameStream
+    from nerfslam.engine.tracking_feed import tracking_events
     from nerfslam.eval.metrics import ate_rmse
 
     conf = Path(__file__).resolve().parents[1] / "conf" / "slam.yaml"
     config = load_experiment(conf, [f"dataset.frames={args.tracking_frames}"]).runs[0].config
-    sequence = build("dataset", config.dataset)
-    tracker = build("tracker", config.tracker, intrinsics=sequence.intrinsics, ground_truth=None,
-                    covariance=build("covariance", config.covariance), seed=args.seed)
-    frames = [sequence[i] for i in range(len(sequence))]
-    start, packets = time.perf_counter(), 0
-    for frame in frames:
-        packets += tracker.track(frame) is not None
-    packets += tracker.finish() is not None
-    seconds = time.perf_counter() - start
+    sequence, tracker = build_tracking(dataclasses.replace(config, seed=args.seed), torch.device("cpu"))
+    seconds, packets, frames = 0.0, 0, len(sequence)
+    for event in tracking_events(FrameStream(sequence), tracker):
+        seconds += event.seconds
+        packets += event.packet is not None
     frame_ids, poses = tracker.trajectory()
     ground_truth = torch.from_numpy(sequence.ground_truth.poses[frame_ids.numpy()])
     ate, _ = ate_rmse(poses[:, :3, 3].double(), ground_truth[:, :3, 3], align="sim3")
-    fps = len(frames) / seconds
+    fps = frames / seconds
     return {"scene": sequence.name, "resolution": [sequence.intrinsics.width, sequence.intrinsics.height],
-            "frames": len(frames), "keyframes": len(frame_ids), "packets": packets, "seconds": round(seconds, 2),
+            "frames": frames, "keyframes": len(frame_ids), "packets": packets, "seconds": round(seconds, 2),
             "frames_per_s": round(fps, 2), "ate_rmse_cm": round(ate * 100, 2),
             "target": {"frames_per_s_min": 5, "met": fps >= 5}}
 

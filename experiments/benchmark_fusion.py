@@ -22,14 +22,16 @@ import numpy as np
 import torch
 
 from nerfslam.config.registry import build, lookup
+from nerfslam.engine.frame_stream import FrameStream
+from nerfslam.engine.tracking_feed import tracking_events
 from nerfslam.tracking.oracle import OracleTrackerConfig
 
 
 def _oracle_packets(sequence, depth: str, seed: int) -> tuple[list, float]:
+    """Every packet of the oracle tracker over ``sequence``, and the seconds spent inside it."""
     tracker = build("tracker", OracleTrackerConfig(poses="gt", depth=depth), ground_truth=sequence.ground_truth, seed=seed)
-    start = time.perf_counter()
-    packets = [p for p in (tracker.track(frame) for frame in sequence.observations()) if p is not None]
-    return packets, time.perf_counter() - start
+    events = list(tracking_events(FrameStream(sequence), tracker))
+    return [e.packet for e in events if e.packet is not None], sum(e.seconds for e in events)
 
 
 def _benchmark_mapper(name: str, packets: list, sequence, voxels: int, views: list[int], device: str) -> dict:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
 
 ROOM = np.array([[-2.0, -1.0, -2.0], [2.0, 1.0, 2.0]])

@@ -14,10 +14,8 @@ import numpy as np
 import torch
 
 from nerfslam.config.registry import ComponentConfig, register
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame, KeyframePacket, Render
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.mapping.base import Render
-from nerfslam.tracking.packet import KeyframePacket
 
 WALL_Z = 2.0
 
@@ -112,6 +110,7 @@ class ToyTrackerConfig(ComponentConfig):
 @register("tracker", "toy", ToyTrackerConfig)
 class ToyTracker:
     map_frame_is_world = True
+    uses_ground_truth = True
 
     def __init__(self, config: ToyTrackerConfig, ground_truth=None, intrinsics=None, **_):
         self.config, self.gt, self.intrinsics = config, ground_truth, intrinsics
@@ -131,7 +130,7 @@ class ToyTracker:
         return KeyframePacket(
             frame_ids=torch.tensor(self.ids), poses=self.trajectory()[1],
             pose_covariances=torch.eye(6).repeat(k, 1, 1) * 1e-6, images=torch.from_numpy(np.stack(self.images)),
-            depths=depth, depth_variances=torch.ones_like(depth), intrinsics=self.intrinsics, timestamp=frame.index,
+            depths=depth, depth_variances=torch.ones_like(depth), intrinsics=self.intrinsics, frame_index=frame.index,
         )
 
     def finish(self) -> None:

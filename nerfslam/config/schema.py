@@ -123,7 +123,7 @@ class RunConfig:
     """One run: the experiment it belongs to, the components, and the fixed sections."""
 
     name: str = "experiment"
-    """Experiment name: the default output folder is ``results/<name>``."""
+    """Experiment name: the default output folder is ``runs/<name>``."""
     description: str = ""
     """Free text shown in reports."""
     seed: int = 0

@@ -1,7 +1,7 @@
 """Frames and sequences, the dataset formats and the synthetic benchmark.
 
 ``from nerfslam.data import Frame, Sequence, GroundTruth, DatasetConfig, DataError``; the names are
-imported on first use, so that ``nerfslam.data.types`` stays cheap to import.
+imported on first use (``Frame`` is the contract's, :mod:`nerfslam.interfaces`).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "Frame": "nerfslam.data.types",
+    "Frame": "nerfslam.interfaces",
     "Sequence": "nerfslam.data.sequence",
     "GroundTruth": "nerfslam.data.sequence",
     "DatasetConfig": "nerfslam.data.sequence",

@@ -20,7 +20,7 @@ from nerfslam.config.registry import ComponentConfig
 from nerfslam.data.backproject import backproject_depth
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import read_depth, read_rgb, resize_depth, resize_rgb
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
 
 BOUNDS_FRAMES = 8

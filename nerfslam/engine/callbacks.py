@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket
 
 
 @dataclasses.dataclass
@@ -48,6 +48,8 @@ class RunState:
     last_stats: dict[str, float] = dataclasses.field(default_factory=dict)
     last_metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
     """The last evaluation that succeeded."""
+    final_metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """The final evaluation's metrics (``evaluation_error`` where it failed); set before ``on_run_end``."""
     final_evaluation_error: str | None = None
     """Traceback of a final evaluation that failed (the run then ends partial)."""
 

@@ -14,7 +14,7 @@ from typing import Callable, Iterator, Protocol
 
 import numpy as np
 
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame
 
 
 class ObservedSequence(Protocol):

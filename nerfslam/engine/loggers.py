@@ -13,7 +13,7 @@ from typing import Any, TextIO
 
 from nerfslam.config.schema import PROTOCOLS, TrainerConfig
 from nerfslam.engine.callbacks import Callback, RunState
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket
 
 log = logging.getLogger(__name__)
 

@@ -1,43 +1,37 @@
-"""``run(spec, run_dir)``: one run of tracker -> covariances -> mapper, and everything it writes.
+"""``run(spec, run_dir)``: one run of tracker -> covariances -> mapper, in its own folder.
 
-The run folder holds ``config.yaml`` (fully resolved), ``log.txt``, ``metrics.csv``, the mapper's
-artefacts, with ``log.save_mesh`` the map's mesh (``mesh_world.ply``), ``trajectory.txt``
-(keyframes, TUM format) and, written last and atomically, ``results.json``; a failed run leaves ``error.txt`` with the traceback instead.  Every attempt is
-built in a staging folder and swapped in only when it ends (:mod:`nerfslam.engine.run_folder`), so a
+The components come from :mod:`nerfslam.engine.assembly`, the loop is
+:class:`nerfslam.engine.trainer.Trainer`, and callbacks write everything: ``log.txt``,
+``metrics.csv`` (:mod:`nerfslam.engine.loggers`), the snapshots, and last the mapper's artefacts,
+with ``log.save_mesh`` the map's mesh (``mesh_world.ply``), ``trajectory.txt`` (keyframes, TUM
+format) and, atomically, ``results.json`` (:class:`nerfslam.engine.results.RunResults`).  The run
+writes ``config.yaml`` (fully resolved) first; a failed run leaves ``error.txt`` with the traceback
+instead of results.  Every attempt is built in a staging folder and swapped in only when it ends (:mod:`nerfslam.engine.run_folder`), so a
 failed or killed rerun never costs the run that had finished before it.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import platform
 import random
-import resource
-import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-import nerfslam
-from nerfslam import hardware
 from nerfslam.atomic import atomic_write
-from nerfslam.config.registry import build
 from nerfslam.config.sweep import RunSpec, config_dict
-from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine import run_folder
+from nerfslam.engine.assembly import assemble, resolve_device
+from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine.loggers import CSVLogger, ProgressLine, TensorBoardLogger, TextLog
+from nerfslam.engine.results import RunResults
 from nerfslam.engine.snapshots import Snapshots
-from nerfslam.engine.trainer import Trainer, timing
-from nerfslam.eval.protocols import Evaluator
-from nerfslam.eval.tracker_depth import TrackerDepthCollector, tracker_depth_metrics
-from nerfslam.mesh.export import MESH_FILE, finish_run_mesh
+from nerfslam.engine.trainer import Trainer
 
 log = logging.getLogger("nerfslam")
 
@@ -67,26 +61,6 @@ class ThreadsBackAfterTracking(Callback):
 
     def on_tracking_end(self, state: RunState) -> None:
         torch.set_num_threads(self.threads)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device: cuda was asked for but torch sees no CUDA device")
-    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
-
-
-def versions() -> dict[str, str]:
-    import skimage
-
-    return {
-        "nerfslam": nerfslam.__version__, "python": sys.version.split()[0], "torch": torch.__version__,
-        "numpy": np.__version__, "opencv": cv2.__version__, "scikit-image": skimage.__version__,
-        "platform": platform.platform(), "cuda": torch.version.cuda or "none",
-    }
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _attach_log(run_dir: Path) -> logging.Handler:
@@ -124,18 +98,8 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         if progress is not None:
             progress.status(f"loading {cfg.dataset.name} data (a synthetic scene is generated on first use)")
 
-        sequence = build("dataset", cfg.dataset)
-        covariance = build("covariance", cfg.covariance)
-        tracker = build("tracker", cfg.tracker, intrinsics=sequence.intrinsics, ground_truth=sequence.ground_truth,
-                        covariance=covariance, seed=cfg.seed, device=device)
-        # Ground-truth bounds only where the tracker's map frame is the world frame (oracles);
-        # otherwise the mapper finds its bounds from the packets.
-        bounds = sequence.ground_truth.bounds() if getattr(tracker, "map_frame_is_world", False) else None
-        mapper = build("mapper", cfg.mapper, seed=cfg.seed, device=device, bounds=bounds)
-        evaluator = Evaluator(sequence, cfg.eval, device)
-
-        depth_collector = TrackerDepthCollector()
-        callbacks: list[Callback] = [TextLog(), CSVLogger(), depth_collector]
+        parts = assemble(cfg, device)
+        callbacks: list[Callback] = [TextLog(), CSVLogger()]
         if concurrent:
             callbacks.append(ThreadsBackAfterTracking(cfg.threads or threads_before[0]))
         if cfg.log.tensorboard and TensorBoardLogger.available():
@@ -143,45 +107,19 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         if progress is not None:
             callbacks.append(progress)
         if cfg.log.snapshot_frames or cfg.log.snapshot_times_s or cfg.log.save_keyframes:
-            callbacks.append(Snapshots(mapper, evaluator, cfg.log.snapshot_frames, cfg.log.snapshot_times_s,
+            callbacks.append(Snapshots(parts.mapper, parts.evaluator, cfg.log.snapshot_frames, cfg.log.snapshot_times_s,
                                        cfg.log.save_keyframes))
         callbacks.extend(extra_callbacks)
+        callbacks.append(RunResults(spec, parts))  # last: it writes results.json once the others are done
         state = RunState(run_dir=run_dir, run_id=spec.run_id, label=spec.label, run_index=run_index,
                          run_count=run_count, mode=cfg.trainer.mode, started_s=wall_start)
-        metrics = Trainer(cfg.trainer, callbacks).fit(state, sequence, tracker, mapper, evaluator)
-
-        # The tracker's own trajectory and depths, before any refinement by the mapper.
-        tracker_sim3, tracker_alignment = evaluator.alignment(*tracker.trajectory())
-        metrics["tracker_ate_rmse_cm"] = tracker_alignment["ate_rmse_cm"]
-        if "alignment_error" in tracker_alignment:
-            metrics["tracker_alignment_error"] = tracker_alignment["alignment_error"]
-        metrics.update(tracker_depth_metrics(depth_collector.depths, sequence.ground_truth, tracker_sim3.scale))
-        if cfg.log.save_mapper:
-            mapper.save(run_dir)
-        score_mesh = cfg.eval.mesh_metrics and sequence.ground_truth.mesh_path is not None
-        if cfg.log.save_mesh or score_mesh:
-            metrics.update(finish_run_mesh(mapper, evaluator, cfg.eval.mesh_resolution,
-                                           run_dir / MESH_FILE if cfg.log.save_mesh else None, score_mesh))
-        _write_trajectory(run_dir / "trajectory.txt", sequence, *mapper.keyframe_poses())
-        results = {
-            "run_id": spec.run_id, "variant": spec.label, "sweep_index": spec.sweep_index, "grid": spec.grid,
-            "scene": sequence.name, "experiment": cfg.name, "config_hash": spec.config_hash, "mode": cfg.trainer.mode,
-            "status": "ok" if state.final_evaluation_error is None else "partial",
-            "metrics": metrics,
-            "steps": state.step, "keyframes": state.keyframes, "frames": state.frames_tracked,
-            "timing": timing(state, time.perf_counter() - wall_start),
-            "peak_rss_mb": peak_rss_mb(), "device": str(device), "versions": versions(),
-            "hardware": hardware.describe(device, getattr(mapper, "mlp_precision", None)),
-        }
-        if state.final_evaluation_error is not None:
-            results["error"] = metrics["evaluation_error"]
-        atomic_write(run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
+        Trainer(cfg.trainer, callbacks).fit(state, parts.sequence, parts.tracker, parts.mapper, parts.evaluator)
         if state.final_evaluation_error is not None:
             # Everything else is written; a partial run still counts as failed (and does not
             # replace a finished one).
             # (the evaluation's own traceback first: error.txt's last line is the summary).
             raise RuntimeError(f"the final evaluation failed:\n{state.final_evaluation_error}\n"
-                               f"{metrics['evaluation_error']}; results.json written with status partial")
+                               f"{state.final_metrics['evaluation_error']}; results.json written with status partial")
         log.info("results written to %s", final_dir / "results.json")
     except KeyboardInterrupt:
         log.warning("run %s interrupted", spec.run_id)
@@ -200,23 +138,3 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             run_folder.keep_failure(final_dir, run_dir)
     run_folder.commit(final_dir, run_dir)
     return final_dir
-
-
-def _write_trajectory(path: Path, sequence: Any, frame_ids: torch.Tensor, poses: torch.Tensor) -> None:
-    """The keyframe trajectory in TUM format (evo reads it), timestamps from the sequence."""
-    from nerfslam.data.formats.tum import write_tum_trajectory
-
-    stamps = np.asarray(sequence.timestamps)[frame_ids.numpy()]
-    write_tum_trajectory(path, stamps, poses.double().numpy())
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value

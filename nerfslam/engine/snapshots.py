@@ -9,15 +9,14 @@ import numpy as np
 from nerfslam.data.images import write_rgb
 from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.eval.protocols import Evaluator
-from nerfslam.mapping.base import Mapper
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket, Mapper
 
 
 class Snapshots(Callback):
     """Renders ``frames`` from their ground-truth poses at each mapping time of ``times_s`` and at
     the end, as ``renders/<tag>_frame<i>.png`` (colour) and ``.npz`` (``rgb``, ``depth`` in metres),
     with ``tag`` ``t060s`` or ``final``; with ``save_keyframes``, writes the tracker's last packet as
-    ``keyframes.npz`` (``frame_ids, poses, images, depths, depth_variances, intrinsics``) and renders
+    ``keyframes.npz`` (:meth:`nerfslam.interfaces.KeyframePacket.to_npz`) and renders
     each of its keyframes from the mapper's (refined) pose as ``renders/final_keyframe<i>.npz``.
 
     Rendering happens between mapper steps, so it does not count as mapping time.
@@ -54,15 +53,7 @@ class Snapshots(Callback):
             self._render(state.run_dir, "final")
         if self.save_keyframes and self.packet is not None:
             p = self.packet
-            none = np.zeros(0, np.float32)
-            np.savez_compressed(
-                state.run_dir / "keyframes.npz", frame_ids=p.frame_ids.numpy(), poses=p.poses.numpy(),
-                images=p.images.numpy().astype(np.float16),
-                depths=p.depths.numpy() if p.depths is not None else none,
-                depth_variances=p.depth_variances.numpy() if p.depth_variances is not None else none,
-                intrinsics=np.array([p.intrinsics.fx, p.intrinsics.fy, p.intrinsics.cx, p.intrinsics.cy,
-                                     p.intrinsics.width, p.intrinsics.height]),
-            )
+            p.to_npz(state.run_dir / "keyframes.npz")
             (state.run_dir / "renders").mkdir(exist_ok=True)
             ids, poses = self.mapper.keyframe_poses()
             pose_of = dict(zip(ids.tolist(), poses))

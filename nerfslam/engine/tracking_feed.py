@@ -18,8 +18,7 @@ import time
 from typing import Iterator
 
 from nerfslam.engine.frame_stream import FrameStream
-from nerfslam.tracking.base import Tracker
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket, Tracker
 
 
 class TrackerError(RuntimeError):

@@ -39,9 +39,7 @@ from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine.frame_stream import FrameStream
 from nerfslam.engine.tracking_feed import SyncFeed, ThreadFeed, Tracked, TrackerError, tracking_events
 from nerfslam.eval.protocols import Evaluator
-from nerfslam.mapping.base import Mapper
-from nerfslam.tracking.base import Tracker
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket, Tracker, Mapper
 
 if TYPE_CHECKING:
     from nerfslam.data.sequence import Sequence
@@ -104,6 +102,7 @@ class Trainer:
                     while next_eval_s <= state.mapping_s:
                         next_eval_s += cfg.eval_every_s
             metrics = self._evaluate(state, mapper, evaluator, final=True)
+            state.final_metrics = metrics
         except BaseException as error:
             self._call("on_exception", state, error)
             raise

@@ -29,7 +29,7 @@ from nerfslam.config.schema import EvalConfig
 from nerfslam.eval.metrics import ate_rmse, depth_errors, psnr, ssim, trajectory_length
 from nerfslam.geometry.align import Sim3, align_poses
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.mapping.base import Mapper
+from nerfslam.interfaces import Mapper
 
 if TYPE_CHECKING:
     from nerfslam.data.sequence import Sequence

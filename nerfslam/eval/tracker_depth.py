@@ -1,7 +1,8 @@
 """How good are the tracker's depths and their predicted uncertainty?
 
-Collects the latest depth and variance the tracker sent for each keyframe, then compares them with
-ground truth after the one global Sim(3) scale (monocular trackers work in their own units):
+Takes the latest depth and variance the tracker sent for each keyframe (:func:`keyframe_depths` of
+each packet, newer ones replacing older), then compares them with ground truth after the one global
+Sim(3) scale (monocular trackers work in their own units):
 
 - ``depth_error_cm``: mean and median absolute depth error over pixels valid in both;
 - ``depth_uncertainty.spearman``: rank correlation of the predicted sigma with the absolute error
@@ -18,24 +19,19 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import spearmanr
 
-from nerfslam.engine.callbacks import Callback, RunState
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket, valid_depth
 
 MAX_PIXELS = 200_000
 """Pixels drawn (evenly) for the rank correlation: plenty for its precision, cheap to rank."""
 
 
-class TrackerDepthCollector(Callback):
-    """Keeps the newest depth and variance of every keyframe from the packets (``(H, W)`` each)."""
-
-    def __init__(self) -> None:
-        self.depths: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def on_keyframe(self, state: RunState, packet: KeyframePacket) -> None:
-        if packet.depths is None:
-            return
-        for k, index in enumerate(packet.frame_ids.tolist()):
-            self.depths[index] = (packet.depths[k].numpy().copy(), packet.depth_variances[k].numpy().copy())
+def keyframe_depths(packet: KeyframePacket) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Frame index -> (depth ``(H, W)``, variance ``(H, W)``), copies, of each keyframe of ``packet``;
+    empty when the packet carries no depth."""
+    if packet.depths is None:
+        return {}
+    return {index: (packet.depths[k].numpy().copy(), packet.depth_variances[k].numpy().copy())
+            for k, index in enumerate(packet.frame_ids.tolist())}
 
 
 def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +42,7 @@ def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_
         gt = ground_truth.depth(index)
         if gt is None or gt.shape != depth.shape:
             continue
-        valid = np.isfinite(depth) & (depth > 0) & np.isfinite(variance) & (variance > 0) & np.isfinite(gt) & (gt > 0)
+        valid = valid_depth(depth) & valid_depth(gt)  # a packet's valid depth has a finite, positive variance
         errors.append(np.abs(depth[valid] * scale - gt[valid]))
         sigmas.append(np.sqrt(variance[valid]) * scale)
     return np.concatenate(errors), np.concatenate(sigmas)

@@ -1,7 +1,7 @@
 """SO(3) / SE(3) exponential and logarithm maps, batched, in torch.
 
 Tangent vectors are ``xi = (omega, v)``: rotation first, then translation, matching the pose
-covariance layout of :class:`nerfslam.tracking.packet.KeyframePacket`.  Perturbations are applied on
+covariance layout of :class:`nerfslam.interfaces.KeyframePacket`.  Perturbations are applied on
 the left: ``T = se3_exp(xi) @ T_hat``.
 """
 

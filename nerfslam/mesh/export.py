@@ -29,7 +29,7 @@ from nerfslam.mesh.visibility import DEPTH_TOLERANCE, cull_unseen
 
 if TYPE_CHECKING:
     from nerfslam.eval.protocols import Evaluator
-    from nerfslam.mapping.base import Mapper
+    from nerfslam.interfaces import Mapper
 
 log = logging.getLogger(__name__)
 

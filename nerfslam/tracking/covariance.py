@@ -201,7 +201,7 @@ def upsample_depth(
 
     Returns:
         ``depth (K, H, W)`` and ``variance (K, H, W)``; pixels whose valid bilinear weight is below
-        one half get depth 0 (invalid) and variance 0.
+        one half are invalid: depth 0 and variance inf (:mod:`nerfslam.interfaces`).
     """
     mask = torch.ones_like(depth) if valid is None else valid.to(depth.dtype)
     stacked = torch.stack([depth * mask, variance * mask, mask], dim=1)
@@ -209,4 +209,4 @@ def upsample_depth(
     weight = up[:, 2]
     keep = weight >= 0.5
     safe = torch.where(keep, weight, torch.ones_like(weight))
-    return torch.where(keep, up[:, 0] / safe, 0.0), torch.where(keep, up[:, 1] / safe, 0.0)
+    return torch.where(keep, up[:, 0] / safe, 0.0), torch.where(keep, up[:, 1] / safe, torch.inf)

@@ -16,7 +16,7 @@ goes out.  The tracker never reads ground truth.
 Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow noise model in BA
 pixels), so the covariances are in map units.  Packet depths are ``1 / rho`` upsampled to the image
 (:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits at a clamp
-bound was never measured and is sent as depth 0 (invalid) with variance 0.  The first keyframe of
+bound was never measured and is sent invalid (depth 0, variance inf).  The first keyframe of
 the window is the gauge: its pose covariance is zero.
 
 Per-pixel terms are float32 and the normal equations float64.  The work is many small tensor
@@ -33,13 +33,12 @@ import torch
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
 from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
-from nerfslam.tracking.packet import KeyframePacket
 
 
 @dataclasses.dataclass
@@ -103,7 +102,7 @@ class DenseBAConfig(ComponentConfig):
 
 
 @dataclasses.dataclass
-class _Keyframe:
+class _BAKeyframe:
     frame_id: int
     image: torch.Tensor  # (H, W, 3) float32 CPU
     flow_image: FlowImage
@@ -112,6 +111,10 @@ class _Keyframe:
 @register("tracker", "dense_ba", DenseBAConfig)
 class DenseBATracker:
     """Monocular dense-BA tracker emitting a :class:`KeyframePacket` on every new keyframe."""
+
+    map_frame_is_world = False
+    """Its map frame and units are its own (monocular: up to a similarity)."""
+    uses_ground_truth = False
 
     def __init__(
         self,
@@ -139,7 +142,7 @@ class DenseBATracker:
         # (h w, 3) float64 ray K^-1 (u, v, 1) of each BA pixel, for the two-view start.
         pixels = np.c_[self._grid.reshape(-1, 2).astype(np.float64), np.ones(h * w)]
         self._grid_rays = pixels @ np.linalg.inv(self.ba_intrinsics.K).T
-        self.keyframes: list[_Keyframe] = []
+        self.keyframes: list[_BAKeyframe] = []
         self.poses = torch.zeros(0, 4, 4, dtype=torch.float64, device=self.device)
         self.inv_depth = torch.zeros(0, h * w, dtype=torch.float32, device=self.device)
         self.edges: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
@@ -156,7 +159,7 @@ class DenseBATracker:
             raise ValueError(f"frame {frame.index}: rgb has shape {frame.rgb.shape}, expected "
                              f"{(self.intrinsics.height, self.intrinsics.width, 3)}")
         flow_image = self.flow.prepare(frame.rgb)
-        keyframe = _Keyframe(frame.index, torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)), flow_image)
+        keyframe = _BAKeyframe(frame.index, torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)), flow_image)
         if not self.keyframes:
             self.keyframes.append(keyframe)
             self.poses = torch.eye(4, dtype=torch.float64, device=self.device)[None]
@@ -210,7 +213,7 @@ class DenseBATracker:
             torch.stack([self.edges[e][1] for e in chosen]),
         )
 
-    def _initialize(self, keyframe: _Keyframe, motion: float) -> KeyframePacket | None:
+    def _initialize(self, keyframe: _BAKeyframe, motion: float) -> KeyframePacket | None:
         """Two-view start from the essential matrix; None (and keep waiting) while the flow does not
         determine it.  A frame whose flow from the first one is too long (``motion`` above
         ``init_max_flow_px``) or mostly inconsistent (DIS lost track: under ``init_min_consistent``
@@ -327,7 +330,7 @@ class DenseBATracker:
         fill = rho[valid].median() if bool(valid.any()) else self.inv_depth[source].median()
         return torch.where(valid, rho, fill).clamp(self.config.ba.min_inverse_depth, self.config.ba.max_inverse_depth)
 
-    def _add_keyframe(self, keyframe: _Keyframe) -> None:
+    def _add_keyframe(self, keyframe: _BAKeyframe) -> None:
         """Append a keyframe (flow edges, motion-only pose, propagated depth); drop the oldest beyond
         the window."""
         previous = self.keyframes[-self.config.neighbors :]
@@ -353,7 +356,7 @@ class DenseBATracker:
             self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
 
     # ------------------------------------------------------------------ BA and packets
-    def _adjust(self, iterations: int, timestamp: int) -> KeyframePacket:
+    def _adjust(self, iterations: int, frame_index: int) -> KeyframePacket:
         """BA of the whole window (first keyframe fixed, scale pinned) and the packet it yields."""
         fixed = torch.zeros(len(self.keyframes), dtype=torch.bool, device=self.device)
         fixed[0] = True
@@ -371,12 +374,15 @@ class DenseBATracker:
         pose_cov = torch.zeros(len(self.keyframes), 6, 6, dtype=torch.float64, device=self.device)
         pose_cov[~fixed] = marginals.pose_covariances.to(pose_cov)
         h, w = self.ba_intrinsics.height, self.ba_intrinsics.width
-        # A depth pinned at a clamp bound was not measured (nothing but the prior held it): invalid.
+        # A depth pinned at a clamp bound was not measured (nothing but the prior held it): invalid,
+        # as is one without a finite, positive variance.
         bounds = self.config.ba
-        measured = (result.inv_depth > bounds.min_inverse_depth * 1.001) & (result.inv_depth < bounds.max_inverse_depth * 0.999)
+        depth_variances = marginals.depth_variances.view(-1, h, w).float()
+        measured = ((result.inv_depth > bounds.min_inverse_depth * 1.001) & (result.inv_depth < bounds.max_inverse_depth * 0.999)
+                    ).view(-1, h, w) & torch.isfinite(depth_variances) & (depth_variances > 0)
         depth, variance = upsample_depth(
-            (1.0 / result.inv_depth).view(-1, h, w).float(), marginals.depth_variances.view(-1, h, w).float(),
-            self.intrinsics.height, self.intrinsics.width, valid=measured.view(-1, h, w),
+            (1.0 / result.inv_depth).view(-1, h, w).float(), depth_variances,
+            self.intrinsics.height, self.intrinsics.width, valid=measured,
         )
         return KeyframePacket(
             frame_ids=torch.tensor([kf.frame_id for kf in self.keyframes], dtype=torch.int64),
@@ -386,5 +392,5 @@ class DenseBATracker:
             depths=depth.float().cpu(),
             depth_variances=variance.float().cpu(),
             intrinsics=self.intrinsics,
-            timestamp=int(timestamp),
+            frame_index=int(frame_index),
         )

@@ -16,12 +16,11 @@ from scipy import ndimage
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_exp
 from nerfslam.tracking.keyframing import KeyframeSelector, induced_flow, mean_flow_magnitude
-from nerfslam.tracking.packet import KeyframePacket
-from nerfslam.tracking.window import ActiveWindow, Keyframe
+from nerfslam.tracking.window import ActiveWindow, WindowKeyframe
 
 _POSE_STREAM, _DEPTH_STREAM = 1, 2
 """Random streams, so that a keyframe's pose noise does not depend on whether depth noise is drawn."""
@@ -289,6 +288,7 @@ class OracleTracker:
 
     map_frame_is_world = True
     """Estimates are ground truth (plus zero-mean noise): the engine may give the mapper the scene's bounds."""
+    uses_ground_truth = True
 
     def __init__(self, config: OracleTrackerConfig, ground_truth: Any = None, seed: int = 0, **_: Any) -> None:
         if ground_truth is None:
@@ -322,7 +322,7 @@ class OracleTracker:
         keyframe = self._make_keyframe(frame, pose, depth)
         self._window.add(keyframe)
         self._estimates[index] = keyframe.pose
-        return self._window.packet(frame.intrinsics, timestamp=index)
+        return self._window.packet(frame.intrinsics, frame_index=index)
 
     def finish(self) -> KeyframePacket | None:
         """Nothing left to refine: the oracle's estimates are final when made."""
@@ -369,14 +369,14 @@ class OracleTracker:
         flow, valid = induced_flow(torch.from_numpy(source_depth), intrinsics, torch.from_numpy(target_from_source))
         return mean_flow_magnitude(flow, valid) / self.config.flow_downsample
 
-    def _make_keyframe(self, frame: Frame, gt_pose: np.ndarray, gt_depth: np.ndarray | None) -> Keyframe:
+    def _make_keyframe(self, frame: Frame, gt_pose: np.ndarray, gt_depth: np.ndarray | None) -> WindowKeyframe:
         c = self.config
         if c.poses == "noisy":
             pose, _ = self._pose_noise.perturb(gt_pose, self._rng(frame.index, _POSE_STREAM))
             covariance = self._pose_noise.covariance
         else:
             pose, covariance = gt_pose, np.zeros((6, 6))
-        keyframe = Keyframe(
+        keyframe = WindowKeyframe(
             frame_id=frame.index,
             pose=torch.from_numpy(pose).float(),
             pose_covariance=torch.from_numpy(covariance).float(),

@@ -8,11 +8,11 @@ from collections.abc import Iterator
 import torch
 
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket
 
 
 @dataclasses.dataclass
-class Keyframe:
+class WindowKeyframe:
     """A tracker's current estimate of one keyframe (CPU float32 tensors, ``H x W`` pixels).
 
     Attributes:
@@ -39,9 +39,9 @@ class ActiveWindow:
         if size < 1:
             raise ValueError(f"active window size must be at least 1, got {size}")
         self.size = size
-        self._keyframes: list[Keyframe] = []
+        self._keyframes: list[WindowKeyframe] = []
 
-    def add(self, keyframe: Keyframe) -> Keyframe | None:
+    def add(self, keyframe: WindowKeyframe) -> WindowKeyframe | None:
         """Append ``keyframe``; the keyframe that fell out of the window, if any."""
         if self._keyframes and keyframe.frame_id <= self._keyframes[-1].frame_id:
             raise ValueError(
@@ -53,10 +53,10 @@ class ActiveWindow:
     def __len__(self) -> int:
         return len(self._keyframes)
 
-    def __iter__(self) -> Iterator[Keyframe]:
+    def __iter__(self) -> Iterator[WindowKeyframe]:
         return iter(self._keyframes)
 
-    def packet(self, intrinsics: Intrinsics, timestamp: int) -> KeyframePacket:
+    def packet(self, intrinsics: Intrinsics, frame_index: int) -> KeyframePacket:
         """The whole window as a :class:`KeyframePacket` (depths None when the keyframes have none)."""
         if not self._keyframes:
             raise ValueError("an empty active window has no packet")
@@ -76,5 +76,5 @@ class ActiveWindow:
             depths=depths,
             depth_variances=variances,
             intrinsics=intrinsics,
-            timestamp=timestamp,
+            frame_index=frame_index,
         )

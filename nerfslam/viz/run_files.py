@@ -19,6 +19,7 @@ from nerfslam.config.registry import build, lookup
 from nerfslam.config.validate import build_dataclass
 from nerfslam.data.sequence import Sequence
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import KeyframePacket
 
 
 @dataclasses.dataclass
@@ -29,8 +30,9 @@ class KeyframeWindow:
         frame_ids: ``(K,)`` int64 sequence index of each keyframe.
         poses: ``(K, 4, 4)`` float64 camera-to-world in the tracker's map frame, OpenCV axes.
         images: ``(K, H, W, 3)`` float32 RGB in [0, 1].
-        depths: ``(K, H, W)`` float32 z-depth in map units (0/NaN invalid), or None (no tracker depth).
-        depth_variances: ``(K, H, W)`` float32 variance of ``depths`` (map units squared), or None.
+        depths: ``(K, H, W)`` float32 z-depth in map units (0 invalid), or None (no tracker depth).
+        depth_variances: ``(K, H, W)`` float32 variance of ``depths`` (map units squared; inf where
+            invalid), or None.
         intrinsics: of ``images``.
         path: the file read.
     """
@@ -80,19 +82,13 @@ def read_keyframes(run_dir: Path) -> KeyframeWindow:
     path = Path(run_dir) / "keyframes.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; the run must be made with log.save_keyframes: true")
-    with np.load(path) as data:
-        missing = {"frame_ids", "poses", "images", "depths", "depth_variances", "intrinsics"} - set(data.files)
-        if missing:
-            raise ValueError(f"{path}: missing array(s) {', '.join(sorted(missing))}")
-        depths, variances = data["depths"], data["depth_variances"]
-        fx, fy, cx, cy, width, height = data["intrinsics"].tolist()
-        return KeyframeWindow(
-            frame_ids=data["frame_ids"].astype(np.int64), poses=data["poses"].astype(np.float64),
-            images=data["images"].astype(np.float32),
-            depths=depths.astype(np.float32) if depths.size else None,
-            depth_variances=variances.astype(np.float32) if variances.size else None,
-            intrinsics=Intrinsics(fx, fy, cx, cy, int(width), int(height)), path=path,
-        )
+    packet = KeyframePacket.from_npz(path)
+    return KeyframeWindow(
+        frame_ids=packet.frame_ids.numpy(), poses=packet.poses.double().numpy(), images=packet.images.numpy(),
+        depths=packet.depths.numpy() if packet.depths is not None else None,
+        depth_variances=packet.depth_variances.numpy() if packet.depth_variances is not None else None,
+        intrinsics=packet.intrinsics, path=path,
+    )
 
 
 def snapshot_tag(time_s: float | None) -> str:
@@ -172,4 +168,4 @@ def map_unit(run_dir: Path) -> str:
     """Unit of the tracker's depths: ``m`` when its map frame is the world frame (oracles), else
     ``map units`` (a monocular tracker's arbitrary scale)."""
     tracker = lookup("tracker", read_run_config(run_dir)["tracker"]["name"]).component_cls
-    return "m" if getattr(tracker, "map_frame_is_world", False) else "map units"
+    return "m" if tracker.map_frame_is_world else "map units"

@@ -10,6 +10,7 @@ import numpy as np
 
 from nerfslam.data.backproject import backproject_depth
 from nerfslam.data.images import resize_depth
+from nerfslam.interfaces import valid_depth
 from nerfslam.viz.run_files import KeyframeWindow, map_unit, open_sequence, read_keyframes, read_results
 
 GAUSSIAN_ONE_SIGMA = 0.6827
@@ -19,7 +20,7 @@ GAUSSIAN_ONE_SIGMA = 0.6827
 def depth_sigma(window: KeyframeWindow) -> np.ndarray:
     """Predicted depth standard deviation ``(K, H, W)`` in map units, NaN where the depth is invalid."""
     window.require_depth()
-    valid = np.isfinite(window.depths) & (window.depths > 0) & np.isfinite(window.depth_variances)
+    valid = valid_depth(window.depths)  # where a packet's depth is valid its variance is finite
     return np.where(valid, np.sqrt(np.maximum(window.depth_variances, 0.0)), np.nan).astype(np.float32)
 
 

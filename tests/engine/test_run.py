@@ -186,7 +186,8 @@ def test_tracker_depth_metrics_rank_sigma_against_error():
     assert calibrated["depth_error_cm"]["mean"] == pytest.approx(np.abs(depth - gt).mean() * 100, rel=1e-4)
     shuffled = tracker_depth_metrics({0: (depth, rng.permutation(sigma.ravel()).reshape(gt.shape) ** 2)}, truth, 1.0)
     assert abs(shuffled["depth_uncertainty"]["spearman"]) < 0.1
-    assert tracker_depth_metrics({0: (depth, np.zeros_like(depth))}, truth, 1.0) == {}
+    # every pixel invalid under the packets' rule (depth 0, variance inf): nothing to compare
+    assert tracker_depth_metrics({0: (np.zeros_like(depth), np.full_like(depth, np.inf))}, truth, 1.0) == {}
 
 
 def test_uncertainty_deciles_match_calibrated_noise_and_expose_overconfident_pixels():

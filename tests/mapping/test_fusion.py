@@ -16,7 +16,7 @@ from nerfslam.mapping.fusion.meshing import extract_mesh
 from nerfslam.mapping.fusion.raycast import MeshRenderer
 from nerfslam.mapping.fusion.tsdf import SigmaFusionConfig, SigmaFusionMapper, TSDFConfig, TSDFMapper
 from nerfslam.tracking.oracle import OracleTracker, OracleTrackerConfig
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket
 
 GRID = {"voxels": 64, "truncation_voxels": 4.0}
 """A 64^3 grid over the 4 m room: 6 cm voxels, a 25 cm truncation (the defaults give 2 cm and 20 cm

@@ -136,7 +136,7 @@ def test_upsample_depth_skips_invalid_pixels():
     variance = torch.tensor([[[0.1, 0.2], [0.3, 1e6]]])
     valid = torch.tensor([[[True, True], [True, False]]])
     up_depth, up_var = upsample_depth(depth, variance, 4, 4, valid=valid)
-    assert float(up_depth[0, -1, -1]) == 0.0 and float(up_var[0, -1, -1]) == 0.0
+    assert float(up_depth[0, -1, -1]) == 0.0 and float(up_var[0, -1, -1]) == float("inf")  # invalid: depth 0, variance inf
     kept = up_depth > 0
     # Every kept value is a convex combination of the three valid ones.
     assert bool((up_depth[kept] >= 1.0).all() and (up_depth[kept] <= 3.0).all())

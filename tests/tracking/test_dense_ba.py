@@ -174,7 +174,7 @@ def test_tracker_packets_are_finite_and_shaped(short_sequence, tracked):
         assert bool((torch.linalg.eigvalsh(cov) > 0).all())
         assert bool((packet.frame_ids[1:] > packet.frame_ids[:-1]).all())
         assert torch.equal(packet.images[-1], torch.from_numpy(frames[int(packet.frame_ids[-1])].rgb))
-    assert [int(p.timestamp) for p in packets] == sorted({int(p.frame_ids[-1]) for p in packets})
+    assert [p.frame_index for p in packets] == sorted({int(p.frame_ids[-1]) for p in packets})
 
 
 def test_tracker_follows_the_camera(short_sequence, tracked):

@@ -9,7 +9,7 @@ import torch
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_exp
 from nerfslam.tracking.keyframing import KeyframeSelector, induced_flow, mean_flow_magnitude
-from nerfslam.tracking.window import ActiveWindow, Keyframe
+from nerfslam.tracking.window import ActiveWindow, WindowKeyframe
 
 INTR = Intrinsics(40.0, 42.0, 15.5, 11.0, 32, 24)
 
@@ -78,8 +78,8 @@ def test_selector_takes_first_frame_then_frames_beyond_the_threshold():
         KeyframeSelector(0.0)
 
 
-def _keyframe(i: int, depth: bool = True) -> Keyframe:
-    return Keyframe(
+def _keyframe(i: int, depth: bool = True) -> WindowKeyframe:
+    return WindowKeyframe(
         frame_id=i,
         pose=torch.eye(4),
         pose_covariance=torch.eye(6) * i,
@@ -93,7 +93,7 @@ def test_window_keeps_the_last_keyframes_and_packs_them_in_order():
     window = ActiveWindow(3)
     evicted = [window.add(_keyframe(i)) for i in range(5)]
     assert [e.frame_id if e else None for e in evicted] == [None, None, None, 0, 1]
-    packet = window.packet(INTR, timestamp=4)
+    packet = window.packet(INTR, frame_index=4)
     assert packet.frame_ids.tolist() == [2, 3, 4]
     assert packet.depths.shape == (3, 24, 32) and packet.images.dtype == torch.float32
     assert packet.depths[:, 0, 0].tolist() == [2.0, 3.0, 4.0]

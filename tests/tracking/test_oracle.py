@@ -66,7 +66,7 @@ def test_packets_hold_the_whole_window(room):
     keyframes = [i for i, _ in packets]
     for n, (i, packet) in enumerate(packets):
         assert packet.frame_ids.tolist() == keyframes[max(0, n - 3) : n + 1]
-        assert packet.timestamp == i and len(packet) == min(n + 1, 4)
+        assert packet.frame_index == i and len(packet) == min(n + 1, 4)
         assert packet.poses.shape == (len(packet), 4, 4) and packet.poses.dtype == torch.float32
         assert packet.images.shape == (len(packet), 48, 64, 3)
         assert packet.depths is None and packet.depth_variances is None

@@ -28,7 +28,7 @@ from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
 
 REPLICA_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}

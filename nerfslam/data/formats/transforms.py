@@ -24,7 +24,7 @@ from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -30,7 +30,7 @@ from nerfslam.data.checks import check_increasing, check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
-from nerfslam.data.types import Frame
+from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
 
 log = logging.getLogger(__name__)

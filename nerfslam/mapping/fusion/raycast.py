@@ -7,7 +7,7 @@ import torch
 import trimesh
 
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.mapping.base import Render
+from nerfslam.interfaces import Render
 
 try:  # Embree (a dependency on x86-64): builds and casts in a fraction of trimesh's own time
     from embreex import rtcore_scene

@@ -30,12 +30,11 @@ import trimesh
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.mapping.base import Render
+from nerfslam.interfaces import KeyframePacket, Render
 from nerfslam.mapping.fusion.grid import TSDFVolume
 from nerfslam.mapping.fusion.meshing import extract_mesh
 from nerfslam.mapping.fusion.raycast import MeshRenderer
 from nerfslam.atomic import atomic_write
-from nerfslam.tracking.packet import KeyframePacket
 
 BOUNDS_PERCENTILE = 0.5
 """Bounds found from depths ignore this percentage of points at each end (outliers)."""
@@ -91,7 +90,7 @@ class SigmaFusionConfig(TSDFConfig):
 
 
 @dataclasses.dataclass
-class _Keyframe:
+class _FusedKeyframe:
     """The latest estimate of one keyframe, as the packet gave it (CPU tensors)."""
 
     pose: torch.Tensor
@@ -100,7 +99,7 @@ class _Keyframe:
     variance: torch.Tensor
     intrinsics: Intrinsics
 
-    def same_as(self, other: "_Keyframe") -> bool:
+    def same_as(self, other: "_FusedKeyframe") -> bool:
         return (
             self.intrinsics == other.intrinsics
             and torch.equal(self.pose, other.pose)
@@ -130,8 +129,8 @@ class TSDFMapper:
         self.device = torch.device(device)
         self._bounds = None if bounds is None else np.asarray(bounds, dtype=np.float64)
         self._volume: TSDFVolume | None = None
-        self._latest: dict[int, _Keyframe] = {}
-        self._fused: dict[int, _Keyframe] = {}
+        self._latest: dict[int, _FusedKeyframe] = {}
+        self._fused: dict[int, _FusedKeyframe] = {}
         self._pending: collections.OrderedDict[int, None] = collections.OrderedDict()
         self._version = 0
         self._renderer: tuple[int, MeshRenderer] | None = None
@@ -149,11 +148,11 @@ class TSDFMapper:
         """Keep the latest estimate of each of the packet's keyframes; queue new and changed ones."""
         if packet.depths is None:
             raise ValueError(
-                f"mapper.name={self.config.name}: packet {packet.timestamp} has no depth maps, and fusion needs "
+                f"mapper.name={self.config.name}: the packet of frame {packet.frame_index} has no depth maps, and fusion needs "
                 "them (is the tracker configured with depth: none?)"
             )
         for k, frame_id in enumerate(packet.frame_ids.tolist()):
-            keyframe = _Keyframe(
+            keyframe = _FusedKeyframe(
                 pose=packet.poses[k].clone(),
                 image=packet.images[k].clone(),
                 depth=packet.depths[k].clone(),
@@ -225,7 +224,7 @@ class TSDFMapper:
         """The voxel grid (None before the first step that had something to fuse)."""
         return self._volume
 
-    def _integrate(self, keyframe: _Keyframe, sign: float) -> None:
+    def _integrate(self, keyframe: _FusedKeyframe, sign: float) -> None:
         weights = self.pixel_weights(keyframe.depth, keyframe.variance)
         self._volume.integrate(keyframe.depth, weights, keyframe.image, keyframe.pose, keyframe.intrinsics, sign=sign)
 

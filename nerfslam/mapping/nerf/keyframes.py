@@ -8,7 +8,7 @@ import dataclasses
 import torch
 
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket
 
 
 @dataclasses.dataclass

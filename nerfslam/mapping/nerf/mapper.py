@@ -23,7 +23,7 @@ from nerfslam import hardware
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.mapping.base import Render
+from nerfslam.interfaces import KeyframePacket, Render
 from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
@@ -40,7 +40,6 @@ from nerfslam.mapping.nerf.rendering import (
 )
 from nerfslam.mapping.nerf.sampling import depth_guided_samples, ray_box_intersection, stratified_samples
 from nerfslam.memory import keep_freed_memory
-from nerfslam.tracking.packet import KeyframePacket
 
 SAMPLERS = ("stratified", "occupancy")
 """Values of ``mapper.sampler``."""

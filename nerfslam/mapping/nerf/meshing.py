@@ -21,7 +21,7 @@ import torch
 import trimesh
 
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.mapping.base import Render
+from nerfslam.interfaces import Render
 from nerfslam.mapping.fusion.grid import TSDFVolume
 from nerfslam.mapping.fusion.meshing import extract_mesh
 

@@ -7,7 +7,7 @@ import torch
 
 from box_room import BoxRoom
 from nerfslam.geometry.lie import so3_exp
-from nerfslam.tracking.packet import KeyframePacket
+from nerfslam.interfaces import KeyframePacket
 
 
 def room_packet(room: BoxRoom, indices, depth_variance: float = 1e-4, poses: torch.Tensor | None = None) -> KeyframePacket:
