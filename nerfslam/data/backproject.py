@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import valid_depth
 
 
 def backproject_depth(depth: np.ndarray, intrinsics: Intrinsics, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -19,8 +20,8 @@ def backproject_depth(depth: np.ndarray, intrinsics: Intrinsics, c2w: np.ndarray
         points: ``(M, 3)`` float64 world coordinates, in row-major pixel order.
         valid: ``(H, W)`` bool, the pixels the points come from.
     """
-    valid = np.isfinite(depth) & (depth > 0)
+    valid = valid_depth(depth)
     v, u = np.nonzero(valid)
     z = depth[v, u].astype(np.float64)
-    cam = np.stack([(u - intrinsics.cx) / intrinsics.fx * z, (v - intrinsics.cy) / intrinsics.fy * z, z], axis=-1)
+    cam = intrinsics.unproject(u, v, z)
     return cam @ c2w[:3, :3].T + c2w[:3, 3], valid

@@ -14,19 +14,18 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig
-from nerfslam.data.backproject import backproject_depth
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import read_depth, read_rgb, resize_depth, resize_rgb
-from nerfslam.interfaces import Frame
+from nerfslam.geometry.bounds import bounds_from_views
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame, valid_depth
 
 BOUNDS_FRAMES = 8
 """Frames back-projected to estimate the scene bounds when there is no mesh."""
-BOUNDS_PERCENTILE = 0.5
-"""Percentile trimmed at each end of the back-projected points (depth outliers, far walls)."""
 CAMERA_BOUNDS_PADDING = 1.0
 """Metres added around the camera positions when they are all the bounds can come from."""
 
@@ -146,9 +145,9 @@ class GroundTruth:
     def bounds(self) -> np.ndarray:
         """The scene's ``(2, 3)`` (min corner, max corner) in world metres.
 
-        From the mesh when there is one; else from the back-projected depth of a few frames
-        (trimmed by :data:`BOUNDS_PERCENTILE` at each end, and always holding the cameras); else from
-        the camera positions padded by :data:`CAMERA_BOUNDS_PADDING`.
+        From the mesh when there is one; else from the depth and cameras of :data:`BOUNDS_FRAMES`
+        frames (:func:`nerfslam.geometry.bounds.bounds_from_views`); else from the camera positions
+        padded by :data:`CAMERA_BOUNDS_PADDING`.
         """
         if self._bounds is None:
             self._bounds = self._compute_bounds()
@@ -162,19 +161,13 @@ class GroundTruth:
         known = np.flatnonzero(np.isfinite(self.poses).all(axis=(1, 2)))
         if known.size == 0:
             raise DataError("ground truth has no known pose: the scene bounds cannot be estimated")
-        centres = self.poses[known, :3, 3]
-        points = []
-        for i in known[np.unique(np.linspace(0, known.size - 1, BOUNDS_FRAMES).round().astype(int))]:
-            depth = self.depth(int(i))
-            if depth is not None:
-                # Every 7th pixel is plenty for percentiles and keeps 1200x680 frames cheap.
-                points.append(backproject_depth(depth, self.intrinsics, self.poses[i])[0][::7])
-        points = np.concatenate(points) if points else np.empty((0, 3))
-        if len(points) == 0:
+        chosen = known[np.unique(np.linspace(0, known.size - 1, BOUNDS_FRAMES).round().astype(int))]
+        views = [(i, depth) for i in chosen if (depth := self.depth(int(i))) is not None]
+        if not any(valid_depth(depth).any() for _, depth in views):
+            centres = self.poses[known, :3, 3]
             return np.stack([centres.min(0) - CAMERA_BOUNDS_PADDING, centres.max(0) + CAMERA_BOUNDS_PADDING])
-        lo = np.minimum(np.percentile(points, BOUNDS_PERCENTILE, axis=0), centres.min(0))
-        hi = np.maximum(np.percentile(points, 100 - BOUNDS_PERCENTILE, axis=0), centres.max(0))
-        return np.stack([lo, hi])
+        return bounds_from_views(torch.from_numpy(self.poses[[i for i, _ in views]]),
+                                 torch.from_numpy(np.stack([depth for _, depth in views])), self.intrinsics)
 
 
 class Sequence:

@@ -7,6 +7,8 @@ import dataclasses
 import numpy as np
 import torch
 
+Array = np.ndarray | torch.Tensor
+
 
 @dataclasses.dataclass(frozen=True)
 class Intrinsics:
@@ -37,6 +39,17 @@ class Intrinsics:
             self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width, height
         )
 
+    def unproject(self, u: Array, v: Array, z: Array | None = None) -> Array:
+        """Camera-frame points ``(..., 3)`` of pixel columns ``u`` and rows ``v`` (same shape, numpy or
+        torch, in their dtype) at z-depth ``z`` (same shape; None: 1, the ray direction with unit z).
+        The one unprojection of the project: every pixel-to-ray and depth-to-point goes through it."""
+        x, y = (u - self.cx) / self.fx, (v - self.cy) / self.fy
+        if isinstance(x, torch.Tensor):
+            rays = torch.stack([x, y, torch.ones_like(x)], dim=-1)
+        else:
+            rays = np.stack([x, y, np.ones_like(x)], axis=-1)
+        return rays if z is None else rays * z[..., None]
+
     def rays(self, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """Camera-frame ray directions with unit z, one per pixel: ``(H, W, 3)``."""
         v, u = torch.meshgrid(
@@ -44,4 +57,4 @@ class Intrinsics:
             torch.arange(self.width, device=device, dtype=dtype),
             indexing="ij",
         )
-        return torch.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, torch.ones_like(u)], dim=-1)
+        return self.unproject(u, v)

@@ -322,7 +322,7 @@ class DenseBATracker:
             self.inv_depth[source].view(1, 1, intr.height, intr.width), grid.view(1, 1, -1, 2),
             mode="bilinear", padding_mode="border", align_corners=False,
         ).view(-1)
-        rays = torch.stack([(targets[:, 0] - intr.cx) / intr.fx, (targets[:, 1] - intr.cy) / intr.fy, torch.ones_like(targets[:, 0])], -1)
+        rays = intr.unproject(targets[:, 0], targets[:, 1])
         relative = (se3_inverse(self.poses[target]) @ self.poses[source]).float()
         z = rays @ relative[2, :3] + relative[2, 3] * src_rho  # rho_src * depth in target
         valid = (z > 1e-3 * src_rho) & (weights > 0)

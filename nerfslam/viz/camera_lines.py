@@ -11,8 +11,7 @@ from nerfslam.geometry.camera import Intrinsics
 def image_corners(intrinsics: Intrinsics, depth: float) -> np.ndarray:
     """``(4, 3)`` camera-frame points of the image corners at z-``depth``."""
     w, h = intrinsics.width, intrinsics.height
-    return np.array([[(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, 1.0]
-                     for u, v in ((0, 0), (w, 0), (w, h), (0, h))]) * depth
+    return intrinsics.unproject(np.array([0.0, w, w, 0.0]), np.array([0.0, 0.0, h, h])) * depth
 
 
 def frustum_segments(c2w: np.ndarray, corners: np.ndarray) -> np.ndarray:

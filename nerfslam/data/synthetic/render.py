@@ -82,10 +82,9 @@ class SceneRenderer:
 
     def _directions(self, pixels: np.ndarray, c2w: np.ndarray) -> np.ndarray:
         """World ray directions ``(N, 3)`` through ``pixels (N, 2)``, scaled so the camera z is 1."""
-        K = self.intrinsics
-        x, y = (pixels[:, 0:1] - K.cx) / K.fx, (pixels[:, 1:2] - K.cy) / K.fy
+        rays = self.intrinsics.unproject(pixels[:, 0], pixels[:, 1])
         R = c2w[:3, :3]
-        return x * R[:, 0] + y * R[:, 1] + R[:, 2]  # explicit: numpy's (N, 3) @ (3, 3) is slow
+        return rays[:, 0:1] * R[:, 0] + rays[:, 1:2] * R[:, 1] + R[:, 2]  # explicit: numpy's (N, 3) @ (3, 3) is slow
 
     def _cast(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First triangle hit ``(N,)`` (-1 = none) and its ray parameter ``(N,)``: with camera-z-unit

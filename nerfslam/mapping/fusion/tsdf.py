@@ -29,15 +29,13 @@ import trimesh
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
+from nerfslam.geometry.bounds import bounds_from_views, pad_bounds
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.interfaces import KeyframePacket, Render
+from nerfslam.interfaces import KeyframePacket, Render, valid_depth
 from nerfslam.mapping.fusion.grid import TSDFVolume
 from nerfslam.mapping.fusion.meshing import extract_mesh
 from nerfslam.mapping.fusion.raycast import MeshRenderer
 from nerfslam.atomic import atomic_write
-
-BOUNDS_PERCENTILE = 0.5
-"""Bounds found from depths ignore this percentage of points at each end (outliers)."""
 
 
 @dataclasses.dataclass
@@ -57,8 +55,9 @@ class TSDFConfig(ComponentConfig):
     one truncation behind (as voxblox does), so that the far side of a surface does not grow into
     space that other views see as free."""
     bounds_padding: float = 0.1
-    """When no scene bounds are given, the bounds of the first keyframes' depths are grown by this
-    fraction of their extent on each side."""
+    """When no scene bounds are given, the box of the first keyframes' depths and cameras
+    (:func:`nerfslam.geometry.bounds.bounds_from_views`) is grown by this fraction of its extent on
+    each side."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.voxels, int) and self.voxels >= 8):
@@ -231,19 +230,12 @@ class TSDFMapper:
     def _grid_bounds(self) -> np.ndarray:
         if self._bounds is not None:
             return self._bounds
-        points = []
-        for keyframe in self._latest.values():
-            depth = torch.nan_to_num(keyframe.depth.double(), nan=0.0)
-            valid = depth > 0
-            rays = keyframe.intrinsics.rays(dtype=torch.float64)[valid] * depth[valid][:, None]
-            pose = keyframe.pose.double()
-            points.append(rays @ pose[:3, :3].T + pose[:3, 3])
-        points = torch.cat(points).numpy()
-        if len(points) == 0:
+        keyframes = list(self._latest.values())
+        depths = torch.stack([keyframe.depth for keyframe in keyframes])
+        if not bool(valid_depth(depths).any()):
             raise ValueError(f"mapper.name={self.config.name}: no valid depth in the keyframes received, cannot find the scene bounds")
-        low, high = np.percentile(points, [BOUNDS_PERCENTILE, 100 - BOUNDS_PERCENTILE], axis=0)
-        pad = self.config.bounds_padding * (high - low).max()
-        return np.stack([low - pad, high + pad])
+        box = bounds_from_views(torch.stack([keyframe.pose for keyframe in keyframes]), depths, keyframes[0].intrinsics)
+        return pad_bounds(box, self.config.bounds_padding)
 
 
 @register("mapper", "sigma_fusion", SigmaFusionConfig)

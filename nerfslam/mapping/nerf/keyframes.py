@@ -140,15 +140,8 @@ class KeyframeStore:
         v, u = pixel // w, pixel % w
         return PixelBatch(
             keyframe=keyframe,
-            directions=pixel_directions(u, v, self.intrinsics),
+            directions=self.intrinsics.unproject(u.float(), v.float()),
             rgb=self._images[keyframe, v, u],
             depth=self._depths[keyframe, v, u],
             variance=self._variances[keyframe, v, u],
         )
-
-
-def pixel_directions(u: torch.Tensor, v: torch.Tensor, intrinsics: Intrinsics) -> torch.Tensor:
-    """Camera-frame directions ``(R, 3)`` with unit z through pixel columns ``u`` and rows ``v (R,)``
-    (the convention of :meth:`nerfslam.geometry.camera.Intrinsics.rays`)."""
-    u, v = u.float(), v.float()
-    return torch.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, torch.ones_like(u)], -1)

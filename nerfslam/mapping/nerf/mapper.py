@@ -22,6 +22,7 @@ import trimesh
 from nerfslam import hardware
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
+from nerfslam.geometry.bounds import bounds_from_views, pad_bounds
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import KeyframePacket, Render
 from nerfslam.mapping.nerf.field import RadianceField
@@ -163,37 +164,6 @@ class NeRFMapperConfig(ComponentConfig):
             raise ConfigError(f"mapper.guided_fraction must be in [0, 1], got {self.guided_fraction}")
 
 
-def pad_bounds(bounds: np.ndarray, padding: float) -> np.ndarray:
-    """``bounds (2, 3)`` grown by ``padding`` times their extent on each side."""
-    bounds = np.asarray(bounds, dtype=np.float64)
-    if bounds.shape != (2, 3) or not np.all(bounds[1] >= bounds[0]):
-        raise ValueError(f"mapper: scene bounds must be (2, 3) min and max corners, got {bounds.tolist()}")
-    pad = padding * np.maximum(bounds[1] - bounds[0], 1e-3)
-    return np.stack([bounds[0] - pad, bounds[1] + pad])
-
-
-def bounds_from_keyframes(poses: torch.Tensor, depths: torch.Tensor | None, intrinsics: Intrinsics) -> np.ndarray:
-    """Scene box ``(2, 3)`` enclosing the camera centres of ``poses (K, 4, 4)`` and the back-projected
-    valid pixels of ``depths (K, H, W)`` (0 or NaN invalid; None: cameras only), their 0.5 / 99.5
-    percentiles, so that stray depths do not inflate it."""
-    centres = poses[:, :3, 3].double()
-    points = [centres]
-    if depths is not None:
-        step = max(1, int(math.sqrt(intrinsics.width * intrinsics.height / 4096)))
-        rays = intrinsics.rays(dtype=torch.float64, device=poses.device)[::step, ::step]
-        # Subsample before the float64 copy: the store holds every keyframe at full resolution.
-        for pose, depth in zip(poses.double(), depths[:, ::step, ::step].double()):
-            valid = torch.isfinite(depth) & (depth > 0)
-            cam = rays[valid] * depth[valid][:, None]
-            points.append(cam @ pose[:3, :3].T + pose[:3, 3])
-    if sum(len(p) for p in points[1:]) == 0 and len(centres) < 2:
-        raise ValueError("mapper: no scene bounds were given and the keyframes have neither depths nor two cameras to span a box")
-    cloud = torch.cat(points)
-    lo = torch.minimum(torch.quantile(cloud, 0.005, dim=0), centres.amin(0))
-    hi = torch.maximum(torch.quantile(cloud, 0.995, dim=0), centres.amax(0))
-    return torch.stack([lo, hi]).cpu().numpy()
-
-
 @register("mapper", "nerf", NeRFMapperConfig)
 class NeRFMapper:
     """Hash-grid NeRF trained on all keyframes received (see the module docstring).
@@ -203,7 +173,7 @@ class NeRFMapper:
         seed: seeds the field's initialisation and the ray sampling.
         device: where the field and keyframes live.
         bounds: ``(2, 3)`` world min and max corners of the scene, or None to derive them from all
-            keyframes received before the first step (:func:`bounds_from_keyframes`; a monocular
+            keyframes received before the first step (:func:`nerfslam.geometry.bounds.bounds_from_views`; a monocular
             tracker's map frame is its own, so ground-truth bounds do not apply); padded by
             ``bounds_padding`` either way.
     """
@@ -264,7 +234,7 @@ class NeRFMapper:
             return
         if len(self.keyframes) == 0:
             raise RuntimeError("NeRFMapper: no keyframes yet; add a packet first")
-        box = bounds_from_keyframes(self.keyframes.poses, self.keyframes.depths, self.keyframes.intrinsics)
+        box = bounds_from_views(self.keyframes.poses, self.keyframes.depths, self.keyframes.intrinsics)
         self._bounds = pad_bounds(box, self.config.bounds_padding)
         log.info("NeRF mapper: scene box %s from %d keyframes", np.round(self._bounds, 3).tolist(), len(self.keyframes))
         self._build_field(self._bounds)

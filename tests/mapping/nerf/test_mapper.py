@@ -6,7 +6,8 @@ import torch
 from box_room import ROOM, BoxRoom
 from nerf_scene import perturb, room_packet
 from nerfslam.config.registry import lookup
-from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig, bounds_from_keyframes, pad_bounds
+from nerfslam.geometry.bounds import bounds_from_views, pad_bounds
+from nerfslam.mapping.nerf.mapper import NeRFMapper, NeRFMapperConfig
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -93,9 +94,9 @@ def test_pose_corrections_stay_zero_without_refinement(room):
     torch.testing.assert_close(mapper.keyframe_poses()[1], torch.from_numpy(room.poses[[0, 1]]).float())
 
 
-def test_bounds_from_keyframes_enclose_the_scene(room):
+def test_bounds_from_views_enclose_the_scene(room):
     packet = room_packet(room, [0, 3, 7])
-    bounds = bounds_from_keyframes(packet.poses, packet.depths, packet.intrinsics)
+    bounds = bounds_from_views(packet.poses, packet.depths, packet.intrinsics)
     assert bounds.shape == (2, 3)
     # The room is 4 x 2 x 4; seen from inside, the box reaches close to its walls.
     centres = packet.poses[:, :3, 3].numpy()
@@ -109,7 +110,7 @@ def test_bounds_from_keyframes_enclose_the_scene(room):
     assert mapper.field is None
     mapper.step()
     np.testing.assert_allclose(mapper.bounds, bounds + [-0.1 * (bounds[1] - bounds[0]), 0.1 * (bounds[1] - bounds[0])])
-    first_only = bounds_from_keyframes(packet.poses[:1], packet.depths[:1], packet.intrinsics)
+    first_only = bounds_from_views(packet.poses[:1], packet.depths[:1], packet.intrinsics)
     assert np.abs(first_only - bounds).max() > 0.1
     # Given bounds are padded the same way.
     np.testing.assert_allclose(pad_bounds(ROOM, 0.05), [[-2.2, -1.1, -2.2], [2.2, 1.1, 2.2]])

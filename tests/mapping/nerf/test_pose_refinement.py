@@ -4,7 +4,6 @@ import torch
 from box_room import BoxRoom
 from nerf_scene import perturb
 from nerfslam.geometry.lie import se3_exp, se3_inverse, se3_log
-from nerfslam.mapping.nerf.keyframes import pixel_directions
 from nerfslam.mapping.nerf.pose_refinement import PoseCorrections
 from nerfslam.mapping.nerf.rendering import composite, render_weights
 from nerfslam.mapping.nerf.sampling import ray_box_intersection, stratified_samples
@@ -50,7 +49,7 @@ def test_refinement_recovers_a_small_perturbation():
     for _ in range(120):
         keyframe = torch.randint(4, (512,), generator=g)
         u, v = torch.randint(32, (512,), generator=g), torch.randint(24, (512,), generator=g)
-        dirs = pixel_directions(u, v, room.intrinsics)
+        dirs = room.intrinsics.unproject(u.float(), v.float())
         with torch.no_grad():
             target = _render(truth, keyframe, dirs)
         out = _render(corrections(noisy), keyframe, dirs)
