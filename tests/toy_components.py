@@ -159,8 +159,8 @@ class ToyMapperConfig(ComponentConfig):
 
 @register("mapper", "toy", ToyMapperConfig)
 class ToyMapper:
-    def __init__(self, config: ToyMapperConfig, seed: int = 0, **_):
-        self.config = config
+    def __init__(self, config: ToyMapperConfig, seed: int = 0, bounds=None, **_):
+        self.config, self.bounds = config, bounds  # bounds: kept for the assembly tests
         self.generator = torch.Generator().manual_seed(seed)
         self.estimate: torch.Tensor | None = None
         self.packet: KeyframePacket | None = None
