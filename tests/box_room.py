@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame
 
 ROOM = np.array([[-2.0, -1.0, -2.0], [2.0, 1.0, 2.0]])
 """Room interior (min, max corner); y points down, the floor is y = 1."""

@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from nerfslam.config.registry import ComponentConfig, register
-from nerfslam.interfaces import Frame, KeyframePacket, Render
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame, KeyframePacket, Render
 
 WALL_Z = 2.0
 

@@ -33,9 +33,9 @@ import torch
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
-from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
+from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair

@@ -16,9 +16,9 @@ from scipy import ndimage
 
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
-from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_exp
+from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.tracking.keyframing import KeyframeSelector, induced_flow, mean_flow_magnitude
 from nerfslam.tracking.window import ActiveWindow, WindowKeyframe
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from nerfslam.config.schema import EvalConfig
-from nerfslam.interfaces import Frame, Render
 from nerfslam.eval.protocols import Evaluator
 from nerfslam.geometry.align import Sim3
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_exp, so3_exp
+from nerfslam.interfaces import Frame, Render
 
 K = Intrinsics(20.0, 20.0, 11.5, 8.5, 24, 18)
 WALL_Z = 3.0

@@ -11,12 +11,12 @@ import trimesh
 from box_room import BoxRoom
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import build, lookup
+from nerfslam.interfaces import KeyframePacket
 from nerfslam.mapping.fusion.grid import TSDFVolume
 from nerfslam.mapping.fusion.meshing import extract_mesh
 from nerfslam.mapping.fusion.raycast import MeshRenderer
 from nerfslam.mapping.fusion.tsdf import SigmaFusionConfig, SigmaFusionMapper, TSDFConfig, TSDFMapper
 from nerfslam.tracking.oracle import OracleTracker, OracleTrackerConfig
-from nerfslam.interfaces import KeyframePacket
 
 GRID = {"voxels": 64, "truncation_voxels": 4.0}
 """A 64^3 grid over the 4 m room: 6 cm voxels, a 25 cm truncation (the defaults give 2 cm and 20 cm

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import torch
 
-from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_exp
+from nerfslam.interfaces import Frame
 from nerfslam.tracking.ba_problem import Edges, project
 
 

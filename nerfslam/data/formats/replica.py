@@ -28,8 +28,8 @@ from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
-from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame
 
 REPLICA_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
 """The camera of iMAP's Replica renders (``dataset.camera: replica_default``)."""

@@ -24,8 +24,8 @@ from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
-from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 """Right-multiplying a camera-to-world pose flips its camera y and z axes (an involution)."""

@@ -30,8 +30,8 @@ from nerfslam.data.checks import check_increasing, check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
-from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame
 
 log = logging.getLogger(__name__)
 

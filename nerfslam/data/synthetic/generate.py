@@ -23,8 +23,8 @@ from nerfslam.atomic import atomic_directory
 from nerfslam.data.formats.replica import write_replica
 from nerfslam.data.synthetic.render import SceneRenderer
 from nerfslam.data.synthetic.scenes import FPS, Scene, build_scene
-from nerfslam.interfaces import Frame
 from nerfslam.geometry.camera import Intrinsics
+from nerfslam.interfaces import Frame
 
 log = logging.getLogger(__name__)
 

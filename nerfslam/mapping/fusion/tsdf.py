@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import trimesh
 
+from nerfslam.atomic import atomic_write
 from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.bounds import bounds_from_views, pad_bounds
@@ -35,7 +36,6 @@ from nerfslam.interfaces import KeyframePacket, Render, valid_depth
 from nerfslam.mapping.fusion.grid import TSDFVolume
 from nerfslam.mapping.fusion.meshing import extract_mesh
 from nerfslam.mapping.fusion.raycast import MeshRenderer
-from nerfslam.atomic import atomic_write
 
 
 @dataclasses.dataclass
