@@ -115,15 +115,20 @@ def project_observations(
     """Project the source pixels of ``obs`` (poses ``(K, 4, 4)`` camera-to-world, ``inv_depth (K, n)``,
     ``rays (n, 3)`` of the BA grid with intrinsics ``intr``)."""
     poses = poses.to(inv_depth.dtype)
-    # One gather of each edge's (R_i, t_i, R_j) per observation.
-    per_edge = torch.cat([poses[edges.ii, :3, :].reshape(-1, 12), poses[edges.jj, :3, :3].reshape(-1, 9)], dim=1)
-    g = per_edge[obs.edge]
-    Ri, ti, Rj = g[:, :12].view(-1, 3, 4)[:, :, :3], g[:, :12].view(-1, 3, 4)[:, :, 3], g[:, 12:].view(-1, 3, 3)
-    rho = inv_depth[edges.ii[obs.edge], obs.pixel]
-    p_world = (Ri * rays[obs.pixel][:, None, :]).sum(-1) + rho[:, None] * ti
-    tj = poses[edges.jj, :3, 3][obs.edge]
-    q = (Rj * (p_world - rho[:, None] * tj)[:, :, None]).sum(1)  # R_j^T (p_w - rho t_j)
-    # q = rho * (point in camera j): its depth there is q_z / rho.
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
+    n = rays.shape[0]
+    src = edges.ii[obs.edge]
+    rho = inv_depth[src, obs.pixel]
+    # The rotations act on the whole grid at once, as batched products, and each observation only
+    # gathers its row: R_i f per keyframe, and (R_j^T R_i) f per edge.
+    world_rays = (rays @ R.transpose(1, 2)).reshape(-1, 3)  # (K n, 3)
+    p_world = world_rays[src * n + obs.pixel] + rho[:, None] * t[src]
+    Rj_T = R[edges.jj].transpose(1, 2)
+    edge_rays = (rays @ (Rj_T @ R[edges.ii]).transpose(1, 2)).reshape(-1, 3)  # (E n, 3)
+    baseline = (Rj_T @ (t[edges.ii] - t[edges.jj])[:, :, None])[:, :, 0]  # (E, 3): R_j^T (t_i - t_j)
+    # q = R_j^T (p_w - rho t_j) = (R_j^T R_i) f + rho R_j^T (t_i - t_j) = rho * (point in camera j):
+    # its depth there is q_z / rho.
+    q = edge_rays[obs.edge * n + obs.pixel] + rho[:, None] * baseline[obs.edge]
     valid = q[:, 2] > 1e-2 * rho
     z = torch.where(valid, q[:, 2], torch.ones_like(q[:, 2]))
     uv = torch.stack([intr.fx * q[:, 0] / z + intr.cx, intr.fy * q[:, 1] / z + intr.cy], dim=-1)
