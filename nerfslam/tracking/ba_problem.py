@@ -251,11 +251,12 @@ def linearize(
     g_obs = torch.cat([torch.cross(proj.p_world, m_res, dim=-1), rho[:, None] * m_res], dim=-1)
     g_edge = torch.zeros(num_edges, 6, dtype=dtype, device=device).index_add_(0, obs.edge, g_obs).to(acc)
 
-    src = edges.ii[obs.edge]
-    p = torch.zeros(K, n, dtype=dtype, device=device).index_put_((src, obs.pixel), (wJd * J_depth).sum(-1), accumulate=True)
+    # Sums over observations as flat index_add_, much faster on the CPU than index_put_ with accumulate.
+    src_pixel = edges.ii[obs.edge] * n + obs.pixel
+    p = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * J_depth).sum(-1)).view(K, n)
     p = options.depth_prior + p.to(acc)
-    g_depth = torch.zeros(K, n, dtype=dtype, device=device).index_put_((src, obs.pixel), (wJd * residual).sum(-1), accumulate=True)
-    g_depth = g_depth.to(acc)
+    g_depth = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * residual).sum(-1))
+    g_depth = g_depth.view(K, n).to(acc)
 
     free = free_index(gauge.fixed.to(device))
     N = int((free >= 0).sum())
@@ -275,12 +276,12 @@ def linearize(
     keys, inverse = torch.unique(depth_kf[keep] * max(N, 1) + pose_kf[keep], return_inverse=True)
     block_of = torch.full((2 * num_edges,), -1, dtype=torch.int64, device=device)
     block_of[keep] = inverse
-    blocks = torch.zeros(keys.numel(), n, 6, dtype=dtype, device=device)
+    blocks = torch.zeros(keys.numel() * n, 6, dtype=dtype, device=device)
     for half, sign in ((block_of[:num_edges], 1.0), (block_of[num_edges:], -1.0)):
         b = half[obs.edge]
         use = b >= 0
-        blocks.index_put_((b[use], obs.pixel[use]), sign * E_obs[use], accumulate=True)
-    blocks = blocks.to(acc)
+        blocks.index_add_(0, b[use] * n + obs.pixel[use], sign * E_obs[use])
+    blocks = blocks.view(keys.numel(), n, 6).to(acc)
 
     C = C4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     g_pose = g_pose.flatten()
