@@ -251,7 +251,7 @@ def linearize(
     g_obs = torch.cat([torch.cross(proj.p_world, m_res, dim=-1), rho[:, None] * m_res], dim=-1)
     g_edge = torch.zeros(num_edges, 6, dtype=dtype, device=device).index_add_(0, obs.edge, g_obs).to(acc)
 
-    # Sums over observations as flat index_add_, much faster on the CPU than index_put_ with accumulate.
+    # Sums over observations: flat index_add_ into (K n) rows.
     src_pixel = edges.ii[obs.edge] * n + obs.pixel
     p = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * J_depth).sum(-1)).view(K, n)
     p = options.depth_prior + p.to(acc)
