@@ -45,10 +45,15 @@ def _child(spec: RunSpec, run_dir: Path, index: int, count: int) -> None:
     _die_with_parent()
     try:
         run(spec, run_dir, index, count)
+        code = 0
     except KeyboardInterrupt:
-        sys.exit(INTERRUPTED)
+        code = INTERRUPTED
     except BaseException:
-        sys.exit(1)
+        code = 1
+    # The attempt's outcome is decided: a Ctrl-C that lands while this process shuts down (its
+    # finalizers running) would only print the traceback of an exception nobody can catch.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
 
 
 def _outcome(spec: RunSpec, run_dir: Path, exitcode: int | None) -> Outcome:
