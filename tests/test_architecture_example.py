@@ -4,13 +4,12 @@ run, and the run recovers that trajectory."""
 import json
 import re
 import sys
-import textwrap
 import types
 from pathlib import Path
 
 import pytest
 
-import toy_components  # noqa: F401
+import toy_components
 from nerfslam.config import load_experiment
 from nerfslam.data.formats.tum import write_tum_trajectory
 from nerfslam.engine.run import run
@@ -28,17 +27,9 @@ def replay_module(monkeypatch):
 
 
 def test_the_worked_example_replays_a_trajectory_through_a_run(tmp_path, replay_module):
-    exp = tmp_path / "replay.yaml"
-    exp.write_text(textwrap.dedent("""
-        name: replay
-        dataset: {name: toy, frames: 12}
-        tracker: {name: replay, keyframe_every: 3}
-        covariance: {name: toy}
-        mapper: {name: toy}
-        trainer: {max_steps: 5, mode: offline, progress: false}
-        eval: {held_out_stride: 1}
-        log: {tensorboard: false}
-    """))
+    exp = toy_components.write_toy_experiment(
+        tmp_path / "replay.yaml", "replay", tracker={"name": "replay", "keyframe_every": 3},
+        trainer={"max_steps": 5, "mode": "offline"}, eval={"held_out_stride": 1})
     spec = load_experiment(exp).runs[0]
     sequence = toy_components.ToySequence(spec.config.dataset)
     # the "other system's" file: the ground truth, on a clock 4 ms off the frames' (the toy camera

@@ -53,23 +53,12 @@ def test_nerf_mapper_resolves_auto_before_building_its_field(cpu):
 
 
 def test_results_json_records_the_hardware(tmp_path):
-    import textwrap
-
-    import toy_components  # noqa: F401  (registers the toy components)
+    import toy_components
     from nerfslam.config import load_experiment
     from nerfslam.engine.run import run
     from nerfslam.mapping.nerf import hashgrid_fused
 
-    path = tmp_path / "e.yaml"
-    path.write_text(textwrap.dedent("""
-        name: hw
-        dataset: {name: toy, frames: 6}
-        tracker: {name: toy, every: 3}
-        covariance: {name: toy}
-        mapper: {name: toy}
-        trainer: {max_steps: 3, progress: false}
-        log: {tensorboard: false}
-    """))
+    path = toy_components.write_toy_experiment(tmp_path / "e.yaml", "hw", dataset={"frames": 6}, trainer={"max_steps": 3})
     results = json.loads((run(load_experiment(path).runs[0], tmp_path / "r") / "results.json").read_text())
     block = results["hardware"]
     assert block["cpu"] == hardware.cpu_model() and block["threads"] == torch.get_num_threads()

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from pathlib import Path
 import time
 
 import numpy as np
 import torch
+import yaml
 
 from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
@@ -35,6 +37,22 @@ sweep:
     weighted depth: {{mapper.rate: 0.3}}
 """
 """An experiment file of three toy runs, the name to be formatted in (the command-line tests')."""
+
+TOY_RUN = {"dataset": {"name": "toy", "frames": 12}, "tracker": {"name": "toy", "every": 3},
+           "covariance": {"name": "toy"}, "mapper": {"name": "toy"}, "trainer": {"progress": False},
+           "log": {"tensorboard": False}}
+"""The sections of a toy run that every engine test starts from."""
+
+
+def write_toy_experiment(path: Path, name: str, **sections: dict) -> Path:
+    """Write an experiment of one toy run to ``path`` and return it: :data:`TOY_RUN` with each given
+    section's keys put over its own (``trainer={"max_steps": 5}``); a section that names a component
+    (``tracker={"name": "replay"}``) and any other section (``eval``, ``sweep``) are taken as given."""
+    doc = {"name": name, **{key: dict(value) for key, value in TOY_RUN.items()}}
+    for key, value in sections.items():
+        doc[key] = {**doc[key], **value} if key in TOY_RUN and "name" not in value else value
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
 
 
 class ToyGroundTruth:

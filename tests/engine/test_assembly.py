@@ -1,7 +1,6 @@
 """The assembly gives ground truth and ground-truth bounds only to the trackers that declare them."""
 
 import dataclasses
-import textwrap
 
 import numpy as np
 import pytest
@@ -37,14 +36,8 @@ class UndeclaredSpy:
 
 
 def config(tmp_path, tracker):
-    path = tmp_path / "exp.yaml"
-    path.write_text(textwrap.dedent(f"""
-        name: assembly
-        dataset: {{name: toy, frames: 6}}
-        tracker: {{name: {tracker}}}
-        covariance: {{name: toy}}
-        mapper: {{name: toy}}
-    """))
+    path = toy_components.write_toy_experiment(tmp_path / "exp.yaml", "assembly", dataset={"frames": 6},
+                                               tracker={"name": tracker})
     return load_experiment(path).runs[0].config
 
 

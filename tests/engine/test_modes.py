@@ -1,30 +1,24 @@
 """The run loop's three modes (offline, interleaved, concurrent) and real-time replay, with toy components."""
 
 import json
-import textwrap
 import threading
 
 import numpy as np
 import pytest
 import torch
 
-import toy_components  # noqa: F401
+import toy_components
 from nerfslam.config import load_experiment
 from nerfslam.config.errors import ConfigError
 from nerfslam.engine.callbacks import Callback
 from nerfslam.engine.frame_stream import FrameStream
 from nerfslam.engine.run import run
 
-EXP = textwrap.dedent("""
-    name: toy_modes
-    dataset: {name: toy, frames: 12}
-    tracker: {name: toy, every: 3}
-    covariance: {name: toy}
-    mapper: {name: toy}
-    trainer: {max_steps: 20, eval_every_steps: 0, progress: false}
-    eval: {held_out_stride: 1}
-    log: {tensorboard: false}
-""")
+
+
+def write_experiment(tmp_path):
+    return toy_components.write_toy_experiment(tmp_path / "toy_modes.yaml", "toy_modes", trainer={
+        "max_steps": 20, "eval_every_steps": 0}, eval={"held_out_stride": 1})
 
 
 class PacketRecorder(Callback):
@@ -38,9 +32,7 @@ class PacketRecorder(Callback):
 
 
 def run_toy(tmp_path, *overrides, callbacks=()):
-    path = tmp_path / "toy_modes.yaml"
-    path.write_text(EXP)
-    spec = load_experiment(path, list(overrides)).runs[0]
+    spec = load_experiment(write_experiment(tmp_path), list(overrides)).runs[0]
     run_dir = tmp_path / "out" / "_".join(o.replace("=", "-") for o in overrides)
     return run(spec, run_dir, extra_callbacks=list(callbacks))
 
@@ -111,8 +103,7 @@ def test_a_component_that_raises_in_a_concurrent_run_ends_it_with_an_error_namin
 
 
 def test_realtime_and_frames_per_step_settings_are_checked_at_load(tmp_path):
-    path = tmp_path / "toy_modes.yaml"
-    path.write_text(EXP)
+    path = write_experiment(tmp_path)
     with pytest.raises(ConfigError, match="trainer.realtime: needs trainer.mode"):
         load_experiment(path, ["trainer.mode=offline", "trainer.realtime=true"])
     with pytest.raises(ConfigError, match="trainer.mode: offline"):

@@ -2,7 +2,6 @@
 
 import csv
 import json
-import textwrap
 
 import pytest
 
@@ -12,27 +11,11 @@ from nerfslam.engine.callbacks import Callback
 from nerfslam.engine.experiment import run_experiment
 from nerfslam.engine.run import run
 
-EXP = textwrap.dedent("""
-    name: toy_exp
-    dataset: {name: toy, frames: 12}
-    tracker: {name: toy, every: 3}
-    covariance: {name: toy}
-    mapper: {name: toy}
-    trainer: {max_steps: 20, eval_every_steps: 5, frames_per_step: 1, progress: false}
-    eval: {held_out_stride: 1}
-    log: {tensorboard: false}
-    sweep:
-      variants:
-        slow: {mapper.rate: 0.05}
-        fast: {mapper.rate: 0.5}
-""")
-
-
 @pytest.fixture
 def experiment(tmp_path):
-    path = tmp_path / "toy_exp.yaml"
-    path.write_text(EXP)
-    return path
+    return toy_components.write_toy_experiment(
+        tmp_path / "toy_exp.yaml", "toy_exp", trainer={"max_steps": 20, "eval_every_steps": 5, "frames_per_step": 1},
+        eval={"held_out_stride": 1}, sweep={"variants": {"slow": {"mapper.rate": 0.05}, "fast": {"mapper.rate": 0.5}}})
 
 
 class Recorder(Callback):
