@@ -17,15 +17,14 @@ import json
 import multiprocessing
 import os
 import platform
-import resource
 import statistics
-import sys
 import time
 from typing import Callable
 
 import torch
 
 from nerfslam.config.schema import PROTOCOLS
+from nerfslam.engine.results import peak_rss_mb
 from nerfslam.mapping.nerf import hashgrid_fused
 from nerfslam.mapping.nerf.hashgrid import HashGrid
 
@@ -36,12 +35,6 @@ HASHGRID_CONFIG = dict(num_levels=16, features_per_level=2, log2_table_size=19, 
 NERFSTUDIO_FORWARD_BACKWARD_S = 1.27
 """nerfstudio's pure-PyTorch HashEncoding, forward+backward of 2^17 points at HASHGRID_CONFIG, measured
 on a 2-core machine like ours (shared/notes/cpu-performance.md); the target is 5x faster."""
-
-
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
 
 
 def _proc_status_mb(field: str) -> float:
