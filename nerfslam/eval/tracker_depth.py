@@ -7,7 +7,10 @@ Sim(3) scale (monocular trackers work in their own units):
 - ``depth_error_cm``: mean and median absolute depth error over pixels valid in both;
 - ``depth_uncertainty.spearman``: rank correlation of the predicted sigma with the absolute error
   (does the tracker know where it is wrong?), and the mean error of the pixels below and above the
-  median sigma.
+  median sigma;
+- ``depth_uncertainty.within_1sigma``: the share of pixels whose error is at most one predicted
+  sigma (0.68 for calibrated Gaussian errors; near 1 when the sigmas are too large, near 0 when
+  too small).
 
 :func:`uncertainty_deciles` goes further for ``experiments/depth_calibration.py``: error against
 predicted sigma per tenth of the pixels, and the mean error under the weights ``1 / variance`` the
@@ -126,8 +129,9 @@ def tracker_depth_metrics(depths: dict[int, tuple[np.ndarray, np.ndarray]], grou
         scale: map units -> metres (the Sim(3) scale of the trajectory alignment).
 
     Returns:
-        ``{"depth_error_cm": {"mean", "median"}, "depth_uncertainty": {"spearman", "error_below_median_sigma_cm",
-        "error_above_median_sigma_cm", "pixels"}}``, or ``{}`` when no pixel can be compared.
+        ``{"depth_error_cm": {"mean", "median"}, "depth_uncertainty": {"spearman", "within_1sigma",
+        "error_below_median_sigma_cm", "error_above_median_sigma_cm", "pixels"}}``, or ``{}`` when no
+        pixel can be compared.
     """
     error, sigma = _errors_and_sigmas(depths, ground_truth, scale)
     if not len(error):
@@ -140,6 +144,7 @@ def tracker_depth_metrics(depths: dict[int, tuple[np.ndarray, np.ndarray]], grou
         "depth_error_cm": {"mean": float(error.mean() * 100), "median": float(np.median(error) * 100)},
         "depth_uncertainty": {
             "spearman": rho,
+            "within_1sigma": float(np.mean(error <= sigma)),
             "error_below_median_sigma_cm": float(error[below].mean() * 100),
             "error_above_median_sigma_cm": float(error[~below].mean() * 100) if (~below).any() else None,
             "pixels": int(len(error)),

@@ -167,6 +167,10 @@ def test_tracker_depth_metrics_rank_sigma_against_error():
     assert calibrated["depth_uncertainty"]["spearman"] > 0.4
     assert calibrated["depth_uncertainty"]["error_below_median_sigma_cm"] < 0.5 * calibrated["depth_uncertainty"]["error_above_median_sigma_cm"]
     assert calibrated["depth_error_cm"]["mean"] == pytest.approx(np.abs(depth - gt).mean() * 100, rel=1e-4)
+    # Gaussian errors of the predicted sigma fall within it 68 % of the time; sigmas 3x too large, 99.7 %
+    assert calibrated["depth_uncertainty"]["within_1sigma"] == pytest.approx(0.6827, abs=0.02)
+    inflated = tracker_depth_metrics({0: (depth, (3 * sigma) ** 2)}, truth, 1.0)
+    assert inflated["depth_uncertainty"]["within_1sigma"] == pytest.approx(0.9973, abs=0.005)
     shuffled = tracker_depth_metrics({0: (depth, rng.permutation(sigma.ravel()).reshape(gt.shape) ** 2)}, truth, 1.0)
     assert abs(shuffled["depth_uncertainty"]["spearman"]) < 0.1
     # every pixel invalid under the packets' rule (depth 0, variance inf): nothing to compare
