@@ -321,6 +321,30 @@ def total_cost(
     return value
 
 
+def variance_factor(
+    poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics, num_free_poses: int,
+    options: BAOptions,
+) -> float:
+    """The a-posteriori variance factor of the flow, ``sum w r^2 / (m - u)``: the robustly weighted
+    squared residuals at the given estimate over the redundancy, with ``m`` residual components (two
+    per observation in front of its camera) and ``u`` unknowns they determine (the observed depths
+    and the free poses); 1 when ``m <= u``.
+
+    The BA weights assume a flow noise (``flow_noise_px`` at confidence 1).  This factor says how much
+    larger (> 1) or smaller than that the residuals came out; covariances multiplied by it describe
+    the noise the flow actually had."""
+    obs = Observations.of(edges)
+    proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
+    residual = obs.target.to(inv_depth.dtype) - proj.uv
+    w, _ = _robust_weights(residual, obs, proj.valid, options.huber_px)
+    seen = proj.valid & (obs.weight > 0)
+    observed = torch.unique((edges.ii[obs.edge] * rays.shape[0] + obs.pixel)[seen]).numel()
+    redundancy = 2 * int(seen.sum()) - observed - 6 * num_free_poses
+    if redundancy <= 0:
+        return 1.0
+    return float((w.double() * (residual.double() ** 2).sum(-1)).sum()) / redundancy
+
+
 def retract(poses: torch.Tensor, inv_depth: torch.Tensor, fixed: torch.Tensor, dx_pose: torch.Tensor,
             dx_depth: torch.Tensor | None, options: BAOptions) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply a step: ``T_i <- exp(dx_i) T_i`` for free poses, ``rho <- clamp(rho + dx)`` (each keeps

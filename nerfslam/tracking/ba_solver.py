@@ -125,6 +125,12 @@ class ArrowSystem:
         dx_depth = (self.g_depth - self.apply_E_transpose(dx_pose)) / p
         return dx_pose.view(-1, 6), dx_depth
 
+    def scaled(self, factor: float) -> "ArrowSystem":
+        """The same system with the information divided by ``factor`` (a variance factor: every
+        covariance derived from it grows by ``factor``)."""
+        return dataclasses.replace(self, C=self.C / factor, p=self.p / factor, g_pose=self.g_pose / factor,
+                                   g_depth=self.g_depth / factor, blocks=self.blocks / factor)
+
     def dense(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The system written out densely, for verification against dense linear algebra only (the
         tracker never calls this): ``C (6N, 6N)``, ``E (6N, M)``, ``p (M,)``, ``g (6N + M,)``."""

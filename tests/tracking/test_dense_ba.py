@@ -8,7 +8,7 @@ import torch
 
 from nerfslam.config.registry import build, lookup
 from nerfslam.geometry.lie import se3_exp
-from nerfslam.tracking.ba_problem import BAOptions, Gauge, bundle_adjust, linearize
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize, variance_factor
 from synthetic_ba import dense_hessian, make_problem, planes_sequence
 
 
@@ -96,6 +96,24 @@ def test_depth_jacobian_blocks_match_finite_differences_of_the_cost():
                 g_plus = linearize(plus, inv_depth, rays, edges, intr, gauge, options)[0].g_depth[a, k]
                 g_minus = linearize(minus, inv_depth, rays, edges, intr, gauge, options)[0].g_depth[a, k]
                 assert float(-(g_plus - g_minus) / (2 * eps)) == pytest.approx(float(block[r]), rel=1e-3, abs=1e-6)
+
+
+@pytest.mark.parametrize("noise_px", [0.3, 1.0])
+def test_variance_factor_recovers_the_flow_noise_the_weights_did_not_assume(noise_px):
+    """Targets with noise of variance ``noise_px^2 / weight`` (the weights right up to a level the BA
+    does not know): after the BA, the factor estimates ``noise_px^2``; it must count the depths
+    and poses the residuals fitted (about a third of the components here), or it comes out low."""
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=4, seed=2)
+    gen = torch.Generator().manual_seed(1)
+    sigma = noise_px / edges.weights.clamp_min(1e-12).sqrt()
+    noisy = Edges(edges.ii, edges.jj, edges.targets + sigma[..., None] * torch.randn(edges.targets.shape, generator=gen, dtype=torch.float64),
+                  edges.weights)
+    fixed = torch.tensor([True, False, False, False])
+    gauge = Gauge(fixed, (0, 3), float((poses[3, :3, 3] - poses[0, :3, 3]).norm()))
+    options = BAOptions(huber_px=1e6, depth_prior=1e-8)
+    result = bundle_adjust(poses, inv_depth, rays, noisy, intr, gauge, options, iterations=20)
+    factor = variance_factor(result.poses, result.inv_depth, rays, noisy, intr, 3, options)
+    assert factor == pytest.approx(noise_px**2, rel=0.12)
 
 
 def test_bundle_adjustment_recovers_poses_and_depths():
