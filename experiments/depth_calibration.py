@@ -6,6 +6,12 @@ pixels, with each tenth's share of the weighted depth loss's weights
 
     python experiments/depth_calibration.py                               # conf/slam.yaml: diorama
     python experiments/depth_calibration.py conf/slam.yaml dataset.scene=gallery
+    python experiments/depth_calibration.py --ground-truth-poses conf/slam.yaml dataset.scene=gallery
+
+``--ground-truth-poses`` hands the dense BA tracker the ground-truth poses (its ``known_poses``): the
+same flow and BA then estimate the depths alone, and the depth error is the matcher's own limit,
+beside which the tracker's error shows what its pose errors add (``"poses"`` in the report says
+which it was).
 
 The depths are each keyframe's last packet, scaled to metres by the Sim(3) that aligns the
 trajectory, as in a run's ``results.json``.  It needs ground-truth depth (synthetic, Replica, TUM).
@@ -27,6 +33,7 @@ from nerfslam.engine.frame_stream import FrameStream
 from nerfslam.engine.tracking_feed import tracking_events
 from nerfslam.eval.protocols import Evaluator
 from nerfslam.eval.tracker_depth import keyframe_depths, tracker_depth_metrics, uncertainty_deciles
+from nerfslam.tracking.dense_ba import DenseBATracker
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,11 +42,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("config", nargs="?", default=str(REPO / "conf" / "slam.yaml"), help="experiment YAML (its first run)")
     parser.add_argument("overrides", nargs="*", help="dotted overrides, e.g. dataset.scene=office")
+    parser.add_argument("--ground-truth-poses", action="store_true",
+                        help="give the dense BA tracker the ground-truth poses: the depth error of its matcher and BA alone")
     args = parser.parse_args(argv)
     cfg = load_experiment(Path(args.config), args.overrides).runs[0].config
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     sequence, tracker = build_tracking(cfg, torch.device("cpu"))
+    if args.ground_truth_poses:
+        if not isinstance(tracker, DenseBATracker):
+            print(f"{args.config}: --ground-truth-poses needs tracker dense_ba, not {cfg.tracker.name}", file=sys.stderr)
+            return 2
+        tracker = DenseBATracker(cfg.tracker, sequence.intrinsics, tracker.covariance, seed=cfg.seed,
+                                 known_poses=sequence.ground_truth.poses)
     depths: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     seconds = 0.0
     for event in tracking_events(FrameStream(sequence), tracker):
@@ -53,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     sim3, alignment = Evaluator(sequence, cfg.eval, "cpu").alignment(ids, poses)
     report = {
         "config": args.config, "overrides": args.overrides, "scene": sequence.name, "frames": len(sequence),
+        "poses": "ground truth" if args.ground_truth_poses else "tracked",
         "keyframes": len(ids), "frames_per_s": len(sequence) / seconds, "ate_rmse_cm": alignment["ate_rmse_cm"],
         "all_finite": bool(torch.isfinite(poses).all()) and all(np.isfinite(d).all() for d, _ in depths.values()),
         **tracker_depth_metrics(depths, sequence.ground_truth, sim3.scale),

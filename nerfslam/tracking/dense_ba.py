@@ -11,7 +11,9 @@ depths, with its depths propagated from the previous keyframe through the flow. 
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors)
 is bundle-adjusted with the first keyframe fixed and the scale pinned (see
 :mod:`nerfslam.tracking.ba_problem`), and a packet with the window's poses, depths and covariances
-goes out.  The tracker never reads ground truth.
+goes out.  The tracker never reads ground truth; a diagnostic may hand it the poses instead
+(``known_poses``), and then the same flow and BA estimate the depths alone, in metres: the
+matcher's own limit, without the tracker's pose errors.
 
 Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow noise model in BA
 pixels), so the covariances are in map units.  The packet's covariances are those of the BA's
@@ -126,9 +128,13 @@ class DenseBATracker:
         covariance: CovarianceEstimator | None = None,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        known_poses: np.ndarray | None = None,
         **_: object,
     ) -> None:
+        """``known_poses``: ``(N, 4, 4)`` camera-to-world of every frame, metres, for the diagnostic
+        of the module docstring (frames are looked up by ``Frame.index``); None to track."""
         self.config = config
+        self.known_poses = None if known_poses is None else torch.as_tensor(known_poses, dtype=torch.float64, device=device)
         cv2.setRNGSeed(seed)  # the essential-matrix RANSAC draws from OpenCV's generator
         self._rng = np.random.default_rng(seed)  # the start's subsets
         self.intrinsics = intrinsics
@@ -165,7 +171,8 @@ class DenseBATracker:
         keyframe = _BAKeyframe(frame.index, torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)), flow_image)
         if not self.keyframes:
             self.keyframes.append(keyframe)
-            self.poses = torch.eye(4, dtype=torch.float64, device=self.device)[None]
+            self.poses = self._known_pose(frame.index)[None] if self.known_poses is not None else \
+                torch.eye(4, dtype=torch.float64, device=self.device)[None]
             self.inv_depth = torch.ones(1, self.rays.shape[0], dtype=torch.float32, device=self.device)
             return None
         motion = np.linalg.norm(self.flow.forward(self.keyframes[-1].flow_image, flow_image), axis=-1).mean()
@@ -216,6 +223,12 @@ class DenseBATracker:
             torch.stack([self.edges[e][1] for e in chosen]),
         )
 
+    def _known_pose(self, frame_index: int) -> torch.Tensor:
+        """The given ``(4, 4)`` camera-to-world of a frame (``known_poses`` mode)."""
+        if not 0 <= frame_index < len(self.known_poses) or not bool(torch.isfinite(self.known_poses[frame_index]).all()):
+            raise ValueError(f"frame {frame_index}: known_poses has no pose for it ({len(self.known_poses)} poses)")
+        return self.known_poses[frame_index]
+
     def _initialize(self, keyframe: _BAKeyframe, motion: float) -> KeyframePacket | None:
         """Two-view start from the essential matrix; None (and keep waiting) while the flow does not
         determine it.  A frame whose flow from the first one is too long (``motion`` above
@@ -223,7 +236,11 @@ class DenseBATracker:
         of the pixels pass its forward-backward check) becomes the new first frame."""
         first = self.keyframes[0]
         pair = self.flow.pair(first.flow_image, keyframe.flow_image)
-        pose = self._relative_pose_from_flow(pair)
+        if self.known_poses is None:
+            pose = self._relative_pose_from_flow(pair)
+        else:
+            b_from_a = se3_inverse(self._known_pose(keyframe.frame_id)) @ self._known_pose(first.frame_id)
+            pose = b_from_a[:3, :3].cpu().numpy(), b_from_a[:3, 3].cpu().numpy()
         if pose is None:
             if motion > self.config.init_max_flow_px or (pair.conf_ab > 0).mean() < self.config.init_min_consistent:
                 self.keyframes[0] = keyframe
@@ -234,14 +251,15 @@ class DenseBATracker:
         if valid.sum() < 0.1 * depth.size:
             return None
         median = float(np.median(depth[valid]))
-        inv_depth = np.where(valid, median / np.where(valid, depth, 1.0), 1.0)
+        unit = median if self.known_poses is None else 1.0  # the map's unit of length
+        inv_depth = np.where(valid, unit / np.where(valid, depth, 1.0), unit / median)
         # A depth the flow constrains less than the BA's depth prior does was not measured (DIS in an
         # untextured or mismatched patch): it starts at the median, and the BA leaves it there.
-        inv_depth[self._flow_information(pair.conf_ab, inv_depth, R, t / median) < self.config.ba.depth_prior] = 1.0
+        inv_depth[self._flow_information(pair.conf_ab, inv_depth, R, t / unit) < self.config.ba.depth_prior] = unit / median
         world_to_cam = np.eye(4)
-        world_to_cam[:3, :3], world_to_cam[:3, 3] = R, t / median
+        world_to_cam[:3, :3], world_to_cam[:3, 3] = R, t / unit
         self.keyframes.append(keyframe)
-        self.poses = torch.stack([self.poses[0], torch.from_numpy(np.linalg.inv(world_to_cam)).to(self.device)])
+        self.poses = torch.stack([self.poses[0], self.poses[0] @ torch.from_numpy(np.linalg.inv(world_to_cam)).to(self.device)])
         rho = torch.from_numpy(inv_depth.reshape(-1)).to(self.device, torch.float32)
         self.inv_depth = rho.clamp(self.config.ba.min_inverse_depth, self.config.ba.max_inverse_depth).repeat(2, 1)
         self._store_pair(first.frame_id, keyframe.frame_id, pair)
@@ -343,13 +361,16 @@ class DenseBATracker:
         self.poses = torch.cat([self.poses, self.poses[-1:]])
         self.inv_depth = torch.cat([self.inv_depth, self.inv_depth[-1:]])
         new = len(self.keyframes) - 1
-        fixed = torch.ones(new + 1, dtype=torch.bool, device=self.device)
-        fixed[new] = False
-        result = bundle_adjust(
-            self.poses, self.inv_depth, self.rays, self._window_edges(lambda s, d: d == new),
-            self.ba_intrinsics, Gauge(fixed, None, 0.0), self.config.ba, self.config.motion_iterations, poses_only=True,
-        )
-        self.poses = result.poses
+        if self.known_poses is not None:
+            self.poses[new] = self._known_pose(keyframe.frame_id)
+        else:
+            fixed = torch.ones(new + 1, dtype=torch.bool, device=self.device)
+            fixed[new] = False
+            result = bundle_adjust(
+                self.poses, self.inv_depth, self.rays, self._window_edges(lambda s, d: d == new),
+                self.ba_intrinsics, Gauge(fixed, None, 0.0), self.config.ba, self.config.motion_iterations, poses_only=True,
+            )
+            self.poses = result.poses
         self.inv_depth[new] = self._propagate_depth(new, new - 1)
         self._fresh = True
         if len(self.keyframes) > self.config.window:
@@ -363,6 +384,8 @@ class DenseBATracker:
         """BA of the whole window (first keyframe fixed, scale pinned) and the packet it yields."""
         fixed = torch.zeros(len(self.keyframes), dtype=torch.bool, device=self.device)
         fixed[0] = True
+        if self.known_poses is not None:
+            fixed[:] = True
         # The scale is held by keyframes that earlier BAs refined, not by the one just added.
         established = torch.ones_like(fixed)
         if self._fresh:

@@ -304,3 +304,26 @@ def test_bad_tracker_settings_fail_when_the_config_loads(override):
 
     with pytest.raises(ConfigError, match=override.split("=")[0].replace(".", r"\.")):
         load_experiment(Path(__file__).parents[2] / "conf" / "slam.yaml", [override])
+
+
+def test_known_poses_give_metric_depths_on_those_poses(short_sequence):
+    """The diagnostic mode: handed the ground-truth poses, the tracker keeps them (no start, no
+    motion-only BA, every pose fixed) and its depths come out in metres, without any scale."""
+    intrinsics, frames = short_sequence
+    truth = np.stack([f.c2w for f in frames])
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(window=4), intrinsics=intrinsics, seed=0,
+                    known_poses=truth)
+    packets = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None] + [tracker.finish()]
+    assert len(packets) > 5 and int(packets[0].frame_ids[1]) == 1  # no wait for a two-view start
+    for packet in packets:
+        assert torch.allclose(packet.poses.double(), torch.from_numpy(truth[packet.frame_ids.numpy()]), atol=1e-6)
+        assert torch.equal(packet.pose_covariances, torch.zeros_like(packet.pose_covariances))
+    for depth, index in zip(packets[-1].depths.numpy(), packets[-1].frame_ids.tolist()):
+        valid = depth > 0
+        relative = np.abs(depth[valid] - frames[index].depth[valid]) / frames[index].depth[valid]
+        assert valid.mean() > 0.9 and np.median(relative) < 0.02 and relative.mean() < 0.05
+    # frames 1, 2 and 3 all become keyframes: the fourth finds no pose to take
+    short = build("tracker", lookup("tracker", "dense_ba").config_cls(window=4), intrinsics=intrinsics, known_poses=truth[:3])
+    with pytest.raises(ValueError, match="frame 3: known_poses has no pose"):
+        for frame in frames[:4]:
+            short.track(frame.observation())
