@@ -4,6 +4,7 @@
 name: dense_ba
 ba_downsample: 4        # BA grid = image / 4 (80x60 at 320x240)
 window: 8               # keyframes in the optimised window
+fixed_keyframes: 4      # poses of the window's oldest 4 held fixed in its BA (they carry the scale on)
 neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors
 keyframe_flow_px: 2.5   # new keyframe when the mean flow from the last one exceeds this (BA pixels)
 iterations: 4           # most LM iterations per new keyframe

@@ -9,8 +9,8 @@ can mirror the whole trajectory), with the scale set so that the first keyframe'
 keyframe starts at the previous keyframe's pose, refined by motion-only BA against the window's
 depths, with its depths propagated from the previous keyframe through the flow.  Then the window
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors)
-is bundle-adjusted with the first keyframe fixed and the scale pinned (see
-:mod:`nerfslam.tracking.ba_problem`), and a packet with the window's poses, depths and covariances
+is bundle-adjusted with its oldest ``fixed_keyframes`` poses fixed (while the window is short,
+fewer, and the scale pinned by a prior; see :mod:`nerfslam.tracking.ba_problem`), and a packet with the window's poses, depths and covariances
 goes out.  The tracker never reads ground truth; a diagnostic may hand it the poses instead
 (``known_poses``), and then the same flow and BA estimate the depths alone, in metres: the
 matcher's own limit, without the tracker's pose errors.
@@ -21,8 +21,8 @@ system scaled by its a-posteriori variance factor
 (:func:`~nerfslam.tracking.ba_problem.variance_factor`): they describe the residuals the flow left in
 this window, not the noise ``flow_noise_px`` assumed.  Packet depths are ``1 / rho`` upsampled to the image
 (:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits at a clamp
-bound was never measured and is sent invalid (depth 0, variance inf).  The first keyframe of
-the window is the gauge: its pose covariance is zero.
+bound was never measured and is sent invalid (depth 0, variance inf).  The fixed keyframes of
+the window are the gauge: their pose covariances are zero.
 
 Per-pixel terms are float32 and the normal equations float64.  The work is many small tensor
 operations: on a busy machine, run with ``torch.set_num_threads(1)`` (run config ``threads: 1``).
@@ -56,6 +56,13 @@ class DenseBAConfig(ComponentConfig):
     """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms)."""
     window: int = 8
     """Keyframes in the optimised window (the oldest is dropped beyond this)."""
+    fixed_keyframes: int = 4
+    """The window BA holds the poses of this many of its oldest keyframes fixed (at most all but
+    two of them; at least the first, the gauge).  Holding only the first and pinning the scale by
+    one distance lets the scale drift: under flow noise a window's poses next to its fixed end come
+    out slightly too far from it, and re-pinning the scale on that distance at every new keyframe
+    shrinks the map, by some 20 % over 200 frames of the benchmark scenes.  Poses that have been
+    through several BAs held fixed carry the scale on from window to window instead."""
     neighbors: int = 2
     """Each new keyframe gets flow edges, both ways, to this many preceding keyframes."""
     keyframe_flow_px: float = 2.5
@@ -97,12 +104,13 @@ class DenseBAConfig(ComponentConfig):
 
     def __post_init__(self) -> None:
         for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
+                        ("fixed_keyframes", self.fixed_keyframes >= 1),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
                         ("init_min_consistent", 0 <= self.init_min_consistent <= 1)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
-                                  "(ba_downsample >= 1, window >= 2, neighbors >= 1, init_subsets >= 0, "
+                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, neighbors >= 1, init_subsets >= 0, "
                                   "init_max_disagreement_deg in (0, 180], init_min_consistent in [0, 1])")
 
 
@@ -381,9 +389,10 @@ class DenseBATracker:
 
     # ------------------------------------------------------------------ BA and packets
     def _adjust(self, iterations: int, frame_index: int) -> KeyframePacket:
-        """BA of the whole window (first keyframe fixed, scale pinned) and the packet it yields."""
+        """BA of the whole window (the oldest poses fixed, see ``fixed_keyframes``; with one fixed,
+        the scale pinned) and the packet it yields."""
         fixed = torch.zeros(len(self.keyframes), dtype=torch.bool, device=self.device)
-        fixed[0] = True
+        fixed[: max(1, min(self.config.fixed_keyframes, len(self.keyframes) - 2))] = True
         if self.known_poses is not None:
             fixed[:] = True
         # The scale is held by keyframes that earlier BAs refined, not by the one just added.

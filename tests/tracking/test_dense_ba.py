@@ -185,14 +185,32 @@ def test_tracker_packets_are_finite_and_shaped(short_sequence, tracked):
         valid = packet.depths > 0  # 0 marks depths the BA did not measure
         assert float(valid.float().mean()) > 0.9
         assert bool((packet.depth_variances[valid] > 0).all())
-        # Gauge: the first keyframe of the window is fixed; the others have SPD covariances.
-        assert torch.equal(packet.pose_covariances[0], torch.zeros(6, 6))
-        cov = packet.pose_covariances[1:].double()
+        # Gauge: the oldest keyframes of the window are fixed (all but two, at most fixed_keyframes);
+        # the others have SPD covariances.
+        fixed = max(1, min(tracker.config.fixed_keyframes, k - 2))
+        assert torch.equal(packet.pose_covariances[:fixed], torch.zeros(fixed, 6, 6))
+        cov = packet.pose_covariances[fixed:].double()
         assert torch.allclose(cov, cov.transpose(1, 2), rtol=1e-4, atol=1e-12)
         assert bool((torch.linalg.eigvalsh(cov) > 0).all())
         assert bool((packet.frame_ids[1:] > packet.frame_ids[:-1]).all())
         assert torch.equal(packet.images[-1], torch.from_numpy(frames[int(packet.frame_ids[-1])].rgb))
     assert [p.frame_index for p in packets] == sorted({int(p.frame_ids[-1]) for p in packets})
+
+
+def test_fixed_keyframes_keep_their_poses_from_the_packet_before(tracked):
+    """A pose the BA holds fixed is the one the previous packet sent for that keyframe, bit for bit;
+    the free ones move."""
+    tracker, packets, _ = tracked
+    moved = 0
+    for before, after in zip(packets, packets[1:]):
+        fixed = max(1, min(tracker.config.fixed_keyframes, len(after) - 2))
+        previous = {int(i): pose for i, pose in zip(before.frame_ids, before.poses)}
+        for k, index in enumerate(after.frame_ids.tolist()):
+            if k < fixed:
+                assert torch.equal(after.poses[k], previous[index])
+            elif index in previous:
+                moved += int(not torch.equal(after.poses[k], previous[index]))
+    assert moved > 0
 
 
 def test_tracker_follows_the_camera(short_sequence, tracked):
@@ -294,7 +312,8 @@ def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
     assert torch.allclose(inner, torch.ones_like(inner), atol=1e-3)
 
 
-@pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5"])
+@pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5",
+                                      "tracker.fixed_keyframes=0"])
 def test_bad_tracker_settings_fail_when_the_config_loads(override):
     """Before any run starts (so --dry-run catches them), naming the key."""
     from pathlib import Path
