@@ -186,11 +186,15 @@ def upsample_depth(
     Both are resampled bilinearly on the corner-aligned pixel grid of
     :meth:`nerfslam.geometry.camera.Intrinsics.scaled`, over valid pixels only (normalised
     interpolation: the bilinear weights of invalid neighbours are dropped and the rest renormalised).
-    Each full-resolution depth is then a convex combination ``sum_i w_i z_i`` of low-resolution
-    depths, whose variance, whatever their correlation, is at most
-    ``(sum_i w_i sigma_i)^2 <= sum_i w_i sigma_i^2``: interpolating the variances with the same
-    weights never understates the uncertainty, and it is exact wherever neighbours agree (a constant
-    block keeps its value).
+    The depth of a full-resolution pixel is ``z = sum_i w_i z_i`` over its low-resolution
+    neighbours; its variance is that of the mixture of their distributions,
+    ``sum_i w_i sigma_i^2 + sum_i w_i (z_i - z)^2``:
+
+    - the first term bounds the variance of ``z`` itself whatever the neighbours' correlation
+      (``(sum_i w_i sigma_i)^2 <= sum_i w_i sigma_i^2``), and is exact where they agree;
+    - the second is the spread of the neighbours: where they straddle a depth edge, the surface under
+      the pixel is as likely any of theirs as the blend, and the variance says so (on a smooth
+      surface it is negligible).
 
     Args:
         depth: ``(K, h, w)`` z-depth.
@@ -204,9 +208,12 @@ def upsample_depth(
         one half are invalid: depth 0 and variance inf (:mod:`nerfslam.interfaces`).
     """
     mask = torch.ones_like(depth) if valid is None else valid.to(depth.dtype)
-    stacked = torch.stack([depth * mask, variance * mask, mask], dim=1)
+    z = depth * mask
+    stacked = torch.stack([z, variance * mask, z * depth, mask], dim=1)
     up = torch.nn.functional.interpolate(stacked, size=(height, width), mode="bilinear", align_corners=False)
-    weight = up[:, 2]
+    weight = up[:, 3]
     keep = weight >= 0.5
     safe = torch.where(keep, weight, torch.ones_like(weight))
-    return torch.where(keep, up[:, 0] / safe, 0.0), torch.where(keep, up[:, 1] / safe, torch.inf)
+    mean = up[:, 0] / safe
+    spread = (up[:, 2] / safe - mean**2).clamp_min(0.0)  # sum_i w_i z_i^2 - z^2 = sum_i w_i (z_i - z)^2
+    return torch.where(keep, mean, 0.0), torch.where(keep, up[:, 1] / safe + spread, torch.inf)

@@ -10,19 +10,19 @@ keyframe starts at the previous keyframe's pose, refined by motion-only BA again
 depths, with its depths propagated from the previous keyframe through the flow.  Then the window
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors)
 is bundle-adjusted with its oldest ``fixed_keyframes`` poses fixed (while the window is short,
-fewer, and the scale pinned by a prior; see :mod:`nerfslam.tracking.ba_problem`), and a packet with the window's poses, depths and covariances
-goes out.  The tracker never reads ground truth; a diagnostic may hand it the poses instead
-(``known_poses``), and then the same flow and BA estimate the depths alone, in metres: the
-matcher's own limit, without the tracker's pose errors.
+fewer, and the scale pinned by a prior; see :mod:`nerfslam.tracking.ba_problem`), and a packet with
+the window's poses, depths and covariances goes out.  The tracker never reads ground truth; a
+diagnostic may hand it the poses instead (``known_poses``), and then the same flow and BA estimate
+the depths alone, in metres: the matcher's own limit, without the tracker's pose errors.
 
 Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow noise model in BA
 pixels), so the covariances are in map units.  The packet's covariances are those of the BA's
 system scaled by its a-posteriori variance factor
 (:func:`~nerfslam.tracking.ba_problem.variance_factor`): they describe the residuals the flow left in
-this window, not the noise ``flow_noise_px`` assumed.  Packet depths are ``1 / rho`` upsampled to the image
-(:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits at a clamp
-bound was never measured and is sent invalid (depth 0, variance inf).  The fixed keyframes of
-the window are the gauge: their pose covariances are zero.
+this window, not the noise ``flow_noise_px`` assumed.  Packet depths are ``1 / rho`` upsampled to
+the image (:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits
+at a clamp bound was never measured and is sent invalid (depth 0, variance inf).  The fixed
+keyframes of the window are the gauge: their pose covariances are zero.
 
 Per-pixel terms are float32 and the normal equations float64.  The work is many small tensor
 operations: on a busy machine, run with ``torch.set_num_threads(1)`` (run config ``threads: 1``).

@@ -131,6 +131,17 @@ def test_upsample_depth_preserves_constant_blocks_and_bounds_variance():
     assert bool((up_var >= sigma_up**2 - 1e-7).all())
 
 
+def test_upsampled_variance_is_the_mixture_of_the_neighbours():
+    """Output pixel 1 of a 1 x 2 -> 1 x 4 upsampling sits a quarter of the way from input pixel 0 to 1
+    (weights 0.75, 0.25): its variance is the mixture's, ``0.75 v0 + 0.25 v1 + 0.75 * 0.25 (z0 - z1)^2``,
+    so a pixel straddling a depth edge is as uncertain as the edge is high."""
+    depth, variance = torch.tensor([[[1.0, 3.0]]]), torch.tensor([[[0.1, 0.3]]])
+    up_depth, up_var = upsample_depth(depth, variance, 1, 4)
+    assert float(up_depth[0, 0, 1]) == pytest.approx(0.75 * 1.0 + 0.25 * 3.0)
+    assert float(up_var[0, 0, 1]) == pytest.approx(0.75 * 0.1 + 0.25 * 0.3 + 0.75 * 0.25 * 4.0)
+    assert float(up_var[0, 0, 0]) == pytest.approx(0.1)  # on a low-resolution pixel: its own variance
+
+
 def test_upsample_depth_skips_invalid_pixels():
     depth = torch.tensor([[[1.0, 2.0], [3.0, 1000.0]]])
     variance = torch.tensor([[[0.1, 0.2], [0.3, 1e6]]])
@@ -138,9 +149,10 @@ def test_upsample_depth_skips_invalid_pixels():
     up_depth, up_var = upsample_depth(depth, variance, 4, 4, valid=valid)
     assert float(up_depth[0, -1, -1]) == 0.0 and float(up_var[0, -1, -1]) == float("inf")  # invalid: depth 0, variance inf
     kept = up_depth > 0
-    # Every kept value is a convex combination of the three valid ones.
+    # Every kept value mixes the three valid ones only: the depth a convex combination, the variance
+    # at most their largest plus the largest squared difference of their depths.
     assert bool((up_depth[kept] >= 1.0).all() and (up_depth[kept] <= 3.0).all())
-    assert bool((up_var[kept] >= 0.1 - 1e-7).all() and (up_var[kept] <= 0.3 + 1e-7).all())
+    assert bool((up_var[kept] >= 0.1 - 1e-7).all() and (up_var[kept] <= 0.3 + 4.0 + 1e-7).all())
     assert int(kept.sum()) == 12  # the invalid pixel's 2x2 block is dropped
 
 
