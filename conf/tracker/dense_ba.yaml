@@ -19,7 +19,7 @@ init_subsets: 4         # ... checked on 4 disjoint random subsets of them:
 init_max_disagreement_deg: 30.0   # each subset's translation within 30 deg of the whole's, or wait
 flow_noise_px: 0.25     # std of a confidence-1 flow vector (BA px): weights = confidence / 0.25^2
 ba:
-  huber_px: 1.0         # Huber threshold, BA pixels
+  huber_px: 0.25        # Huber threshold, BA pixels (= flow_noise_px: one sigma of a confident vector)
   depth_prior: 0.01     # weak prior on each inverse depth (caps unobserved variance at 100)
   scale_prior: 1.0e+6   # weight pinning the monocular scale
   lm_lambda: 1.0e-4

@@ -51,8 +51,11 @@ class Edges:
 class BAOptions:
     """Robust kernel, priors and damping of :func:`bundle_adjust`."""
 
-    huber_px: float = 1.0
-    """Huber threshold on the residual norm, BA pixels."""
+    huber_px: float = 0.25
+    """Huber threshold on the residual norm, BA pixels: the dense tracker's ``flow_noise_px``, one
+    assumed sigma of a confident flow vector.  DIS's confident vectors are a few hundredths of a BA
+    pixel off; at 1 px, mismatched vectors of a few tenths still counted fully, and they bias the
+    window's scale (ATE 1.06-2.9x higher on the ten benchmark scenes, measured)."""
     depth_prior: float = 1e-2
     """Weight of a weak zero-residual prior on each inverse depth (DROID-SLAM's ``eta``): bounds the
     variance of unobserved pixels at ``1 / depth_prior``."""
