@@ -340,9 +340,8 @@ def variance_factor(
     proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
     residual = obs.target.to(inv_depth.dtype) - proj.uv
     w, _ = _robust_weights(residual, obs, proj.valid, options.huber_px)
-    seen = proj.valid & (obs.weight > 0)
-    observed = torch.unique((edges.ii[obs.edge] * rays.shape[0] + obs.pixel)[seen]).numel()
-    redundancy = 2 * int(seen.sum()) - observed - 6 * num_free_poses
+    observed = torch.unique((edges.ii[obs.edge] * rays.shape[0] + obs.pixel)[proj.valid]).numel()
+    redundancy = 2 * int(proj.valid.sum()) - observed - 6 * num_free_poses
     if redundancy <= 0:
         return 1.0
     return float((w.double() * (residual.double() ** 2).sum(-1)).sum()) / redundancy

@@ -209,11 +209,12 @@ def upsample_depth(
     """
     mask = torch.ones_like(depth) if valid is None else valid.to(depth.dtype)
     z = depth * mask
-    stacked = torch.stack([z, variance * mask, z * depth, mask], dim=1)
+    # float64: the spread is a difference of two near-equal sums of squared depths.
+    stacked = torch.stack([z, variance * mask, z * depth, mask], dim=1).double()
     up = torch.nn.functional.interpolate(stacked, size=(height, width), mode="bilinear", align_corners=False)
     weight = up[:, 3]
     keep = weight >= 0.5
     safe = torch.where(keep, weight, torch.ones_like(weight))
     mean = up[:, 0] / safe
     spread = (up[:, 2] / safe - mean**2).clamp_min(0.0)  # sum_i w_i z_i^2 - z^2 = sum_i w_i (z_i - z)^2
-    return torch.where(keep, mean, 0.0), torch.where(keep, up[:, 1] / safe + spread, torch.inf)
+    return torch.where(keep, mean, 0.0).to(depth.dtype), torch.where(keep, up[:, 1] / safe + spread, torch.inf).to(variance.dtype)
