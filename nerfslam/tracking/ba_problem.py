@@ -215,7 +215,14 @@ def linearize(
         options: robust kernel and priors.
 
     Returns:
-        The :class:`ArrowSystem` over the free poses and all depths, and the cost.
+        The :class:`ArrowSystem` over the free poses and all depths, and the cost.  The system
+        carries the a-posteriori variance factor of the flow, ``sum w r^2 / (m - u)``: the robustly
+        weighted squared residuals over the redundancy, with ``m`` residual components (two per
+        observation in front of its camera) and ``u`` the unknowns they determine (the depths they
+        inform and the free poses); 1 when ``m <= u``.  The weights assume a flow noise
+        (``flow_noise_px`` at confidence 1); the factor says how much larger (> 1) or smaller than
+        that the residuals came out, and covariances multiplied by it describe the noise the flow
+        actually had.
     """
     K, n = inv_depth.shape
     device, dtype = inv_depth.device, inv_depth.dtype
@@ -257,12 +264,15 @@ def linearize(
     # Sums over observations: flat index_add_ into (K n) rows.
     src_pixel = edges.ii[obs.edge] * n + obs.pixel
     p = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * J_depth).sum(-1)).view(K, n)
+    informed = int((p > 0).sum())
     p = options.depth_prior + p.to(acc)
     g_depth = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * residual).sum(-1))
     g_depth = g_depth.view(K, n).to(acc)
 
     free = free_index(gauge.fixed.to(device))
     N = int((free >= 0).sum())
+    redundancy = 2 * int(proj.valid.sum()) - informed - 6 * N
+    factor = float((w.to(acc) * (residual.to(acc) ** 2).sum(-1)).sum()) / redundancy if redundancy > 0 else 1.0
     fi, fj = free[edges.ii], free[edges.jj]
     C4 = torch.zeros(N, N, 6, 6, dtype=acc, device=device)
     g_pose = torch.zeros(N, 6, dtype=acc, device=device)
@@ -297,7 +307,7 @@ def linearize(
         C[sl, sl] += options.scale_prior * torch.outer(J_s, J_s)
         g_pose[sl] -= options.scale_prior * J_s * r_s
         total_cost += 0.5 * options.scale_prior * float(r_s) ** 2
-    system = ArrowSystem(C, p, g_pose, g_depth, keys // max(N, 1), keys % max(N, 1), blocks)
+    system = ArrowSystem(C, p, g_pose, g_depth, keys // max(N, 1), keys % max(N, 1), blocks, factor)
     return system, total_cost
 
 
@@ -322,29 +332,6 @@ def total_cost(
         r_s, _ = _scale_residual(poses, *gauge.scale_pair, gauge.scale_distance)
         value += 0.5 * options.scale_prior * float(r_s) ** 2
     return value
-
-
-def variance_factor(
-    poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics, num_free_poses: int,
-    options: BAOptions,
-) -> float:
-    """The a-posteriori variance factor of the flow, ``sum w r^2 / (m - u)``: the robustly weighted
-    squared residuals at the given estimate over the redundancy, with ``m`` residual components (two
-    per observation in front of its camera) and ``u`` unknowns they determine (the observed depths
-    and the free poses); 1 when ``m <= u``.
-
-    The BA weights assume a flow noise (``flow_noise_px`` at confidence 1).  This factor says how much
-    larger (> 1) or smaller than that the residuals came out; covariances multiplied by it describe
-    the noise the flow actually had."""
-    obs = Observations.of(edges)
-    proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
-    residual = obs.target.to(inv_depth.dtype) - proj.uv
-    w, _ = _robust_weights(residual, obs, proj.valid, options.huber_px)
-    observed = torch.unique((edges.ii[obs.edge] * rays.shape[0] + obs.pixel)[proj.valid]).numel()
-    redundancy = 2 * int(proj.valid.sum()) - observed - 6 * num_free_poses
-    if redundancy <= 0:
-        return 1.0
-    return float((w.double() * (residual.double() ** 2).sum(-1)).sum()) / redundancy
 
 
 def retract(poses: torch.Tensor, inv_depth: torch.Tensor, fixed: torch.Tensor, dx_pose: torch.Tensor,

@@ -38,6 +38,8 @@ class ArrowSystem:
         block_pose: ``(B,)`` int64, free pose (``0..N-1``) whose rows block ``b`` fills.
         blocks: ``(B, n, 6)``; ``E[6 q + r, a n + k] = blocks[b, k, r]`` for ``q = block_pose[b]``,
             ``a = block_depth[b]``.  Each ``(block_depth, block_pose)`` pair occurs at most once.
+        variance_factor: the a-posteriori variance factor of the residuals at the linearisation
+            point (see :func:`nerfslam.tracking.ba_problem.linearize`); 1 when unknown.
     """
 
     C: torch.Tensor
@@ -47,6 +49,7 @@ class ArrowSystem:
     block_depth: torch.Tensor
     block_pose: torch.Tensor
     blocks: torch.Tensor
+    variance_factor: float = 1.0
 
     def __post_init__(self) -> None:
         pairs = self.block_depth * max(self.num_poses, 1) + self.block_pose
@@ -129,7 +132,8 @@ class ArrowSystem:
         """The same system with the information divided by ``factor`` (a variance factor: every
         covariance derived from it grows by ``factor``)."""
         return dataclasses.replace(self, C=self.C / factor, p=self.p / factor, g_pose=self.g_pose / factor,
-                                   g_depth=self.g_depth / factor, blocks=self.blocks / factor)
+                                   g_depth=self.g_depth / factor, blocks=self.blocks / factor,
+                                   variance_factor=self.variance_factor / factor)
 
     def dense(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The system written out densely, for verification against dense linear algebra only (the

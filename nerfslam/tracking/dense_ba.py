@@ -18,7 +18,7 @@ the depths alone, in metres: the matcher's own limit, without the tracker's pose
 Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow noise model in BA
 pixels), so the covariances are in map units.  The packet's covariances are those of the BA's
 system scaled by its a-posteriori variance factor
-(:func:`~nerfslam.tracking.ba_problem.variance_factor`): they describe the residuals the flow left in
+(:func:`~nerfslam.tracking.ba_problem.linearize`): they describe the residuals the flow left in
 this window, not the noise ``flow_noise_px`` assumed.  Packet depths are ``1 / rho`` upsampled to
 the image (:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits
 at a clamp bound was never measured and is sent invalid (depth 0, variance inf).  The fixed
@@ -41,7 +41,7 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
 from nerfslam.interfaces import Frame, KeyframePacket
-from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, variance_factor
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
 
@@ -400,14 +400,12 @@ class DenseBATracker:
         if self._fresh:
             established[-1] = False
         self._fresh = False
-        edges = self._window_edges()
         result = bundle_adjust(
-            self.poses, self.inv_depth, self.rays, edges, self.ba_intrinsics,
+            self.poses, self.inv_depth, self.rays, self._window_edges(), self.ba_intrinsics,
             Gauge.first_fixed(self.poses, fixed, established), self.config.ba, iterations,
         )
         self.poses, self.inv_depth = result.poses, result.inv_depth
-        factor = variance_factor(self.poses, self.inv_depth, self.rays, edges, self.ba_intrinsics, int((~fixed).sum()), self.config.ba)
-        marginals = self.covariance(result.system.scaled(factor), result.inv_depth)
+        marginals = self.covariance(result.system.scaled(result.system.variance_factor), result.inv_depth)
         pose_cov = torch.zeros(len(self.keyframes), 6, 6, dtype=torch.float64, device=self.device)
         pose_cov[~fixed] = marginals.pose_covariances.to(pose_cov)
         h, w = self.ba_intrinsics.height, self.ba_intrinsics.width

@@ -8,7 +8,7 @@ import torch
 
 from nerfslam.config.registry import build, lookup
 from nerfslam.geometry.lie import se3_exp
-from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize, variance_factor
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize
 from synthetic_ba import dense_hessian, make_problem, planes_sequence
 
 
@@ -112,7 +112,7 @@ def test_variance_factor_recovers_the_flow_noise_the_weights_did_not_assume(nois
     gauge = Gauge(fixed, (0, 3), float((poses[3, :3, 3] - poses[0, :3, 3]).norm()))
     options = BAOptions(huber_px=1e6, depth_prior=1e-8)
     result = bundle_adjust(poses, inv_depth, rays, noisy, intr, gauge, options, iterations=20)
-    factor = variance_factor(result.poses, result.inv_depth, rays, noisy, intr, 3, options)
+    factor = result.system.variance_factor  # linearised at the result
     assert factor == pytest.approx(noise_px**2, rel=0.12)
 
 
