@@ -10,7 +10,8 @@ reproduction resumes; ``--force`` reruns), which also writes its ``table.md/.tex
 ``convergence.png/.svg`` (Fig. 7 is ``ablation_depth/convergence.png``).  Then the figures of
 :data:`FIGURES` are built into ``<out>/figures/`` from the run folders, each from the first of its
 candidate sources that exists; a figure with no source is skipped with a note.  A config file that
-does not exist yet is skipped with a note too.
+does not exist yet is skipped with a note too, and so is an experiment whose dataset folder is absent
+(online_tum reads ``../shared/data/tum_fr3_teddy``: run from the repository root).
 
 ``--quick`` shrinks every experiment (fewer and smaller frames, seconds of mapping instead of
 minutes, one scene of each grid); its numbers are a smoke test of the pipeline, not results.
@@ -43,42 +44,57 @@ class PaperExperiment:
     ``--quick`` only, since the config file itself holds the full mode's (so that
     ``nerfslam-exp CONFIG --out results/NAME`` computes the committed runs' hashes and skips them)."""
     quick: tuple[str, ...] = ()
-    """Extra overrides of ``--quick`` for this experiment (after :data:`QUICK_OVERRIDES`)."""
+    """Overrides of ``--quick`` for this experiment (sizes and budgets; after the formatted ``overrides``)."""
 
 
-SNAPSHOT_TIMES = {"full": {"fig5_s": 60, "fig6_s": 120}, "quick": {"fig5_s": 3, "fig6_s": 6}}
+SNAPSHOT_TIMES = {"full": {"fig5_s": 60, "fig6_s": 120}, "quick": {"fig5_s": 2, "fig6_s": 4}}
 """Mapping seconds at which Fig. 5 and Fig. 6 show the renders (the paper: 60 s and 120 s)."""
 
-QUICK_OVERRIDES = ("dataset.frames=32", "dataset.width=160", "dataset.height=120", "dataset.supersample=1",
-                   "eval.max_views=2")
-"""Every experiment under ``--quick``: a short, small synthetic sequence (at 80x60 the dense BA
-tracker's 1/4-resolution flow is 20x15 pixels and never moves 2.5 px in 32 frames: no keyframe)."""
+QUICK_EVAL = ("eval.max_views=2", "eval.mesh_resolution=64")
+"""Every experiment under ``--quick``: two views per protocol, a coarse mesh."""
 
-QUICK_NERF = ("trainer.max_time_s=6", "trainer.eval_every_s=3", "eval.schedule_views=1")
-"""``--quick`` budgets of the NeRF experiments: 6 s of mapping (the fusion ones are step-limited)."""
+QUICK_SYNTHETIC = ("dataset.frames=32", "dataset.width=160", "dataset.height=120", "dataset.supersample=1",
+                   *QUICK_EVAL)
+"""A synthetic experiment under ``--quick``: a short, small sequence (at 80x60 the dense BA tracker's
+1/4-resolution flow is 20x15 pixels and never moves 2.5 px in 32 frames: no keyframe)."""
+
+QUICK_TUM = ("dataset.stop=32", *QUICK_EVAL)
+"""The TUM clip under ``--quick``: its first 32 frames at the config's 320x240 (at 160x120 the slow
+start of the clip makes no keyframe in 60 frames)."""
+
+QUICK_NERF = ("trainer.max_time_s=4", "trainer.eval_every_s=2", "eval.schedule_views=1")
+"""``--quick`` budgets of the NeRF experiments: 4 s of mapping (the fusion ones are step-limited)."""
 
 EXPERIMENTS = (
     PaperExperiment(
         "table_synthetic", "conf/table_synthetic.yaml",
         "Table 1: Depth L1 and PSNR per scene for TSDF-Fusion, sigma-Fusion, NeRF without depth and ours; "
         "Fig. 1",
-        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig5_s}]"), quick=QUICK_NERF),
+        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig5_s}]"), quick=QUICK_SYNTHETIC + QUICK_NERF),
     PaperExperiment(
         "table_fusion", "conf/table_fusion.yaml",
         "Table 1's fusion baselines (TSDF-Fusion vs sigma-Fusion) on the oracle's noisy depth",
-        overrides=("log.save_keyframes=true",)),
+        overrides=("log.save_keyframes=true",), quick=QUICK_SYNTHETIC),
     PaperExperiment(
         "ablation_pose", "conf/ablation_pose.yaml",
         "Fig. 5: renders after 60 s with ground-truth / noisy poses and ground-truth / no depth, and ours",
-        overrides=("log.snapshot_times_s=[{fig5_s}]",), quick=QUICK_NERF),
+        overrides=("log.snapshot_times_s=[{fig5_s}]",), quick=QUICK_SYNTHETIC + QUICK_NERF),
     PaperExperiment(
         "ablation_depth", "conf/ablation_depth.yaml",
         "Fig. 6 (raw vs weighted depth after 120 s) and Fig. 7 (convergence: no / raw / weighted depth)",
-        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig6_s}]"), quick=QUICK_NERF),
+        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig6_s}]"), quick=QUICK_SYNTHETIC + QUICK_NERF),
     PaperExperiment(
         "ablation_depth_oracle", "conf/ablation_depth_oracle.yaml",
         "Fig. 7 on ground-truth poses with the oracle's noisy depth and variances (a controlled ablation)",
-        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig6_s}]"), quick=QUICK_NERF),
+        overrides=("log.save_keyframes=true", "log.snapshot_times_s=[{fig6_s}]"), quick=QUICK_SYNTHETIC + QUICK_NERF),
+    PaperExperiment(
+        "online", "conf/online.yaml",
+        "Sec. 3.3: offline against concurrent tracking and mapping on two synthetic scenes",
+        quick=QUICK_SYNTHETIC + QUICK_NERF),
+    PaperExperiment(
+        "online_tum", "conf/online_tum.yaml",
+        "Sec. 3.3 on real video: offline, concurrent and real-time concurrent runs on the shared TUM clip",
+        quick=QUICK_TUM + QUICK_NERF),
 )
 
 Source = tuple[str, str]
@@ -143,10 +159,18 @@ FIGURES = (
 
 def overrides_for(spec: PaperExperiment, quick: bool, extra: list[str]) -> list[str]:
     """The dotted overrides of ``spec`` in this mode, then the command line's ``--set`` ones."""
-    chosen = [o.format(**SNAPSHOT_TIMES["quick"]) for o in spec.overrides] if quick else []
-    if quick:
-        chosen += [*QUICK_OVERRIDES, *spec.quick]
+    chosen = [*(o.format(**SNAPSHOT_TIMES["quick"]) for o in spec.overrides), *spec.quick] if quick else []
     return chosen + list(extra)
+
+
+def missing_data(experiment) -> str | None:
+    """The first dataset folder a run of ``experiment`` names that does not exist (relative paths from
+    the working directory, as the loaders read them), or None; the synthetic scenes need none."""
+    for run in experiment.runs:
+        path = run.config.dataset.path
+        if path and not Path(path).expanduser().is_dir():
+            return path
+    return None
 
 
 def first_grid_point(experiment) -> list[str]:
@@ -246,6 +270,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         overrides = overrides_for(spec, args.quick, args.overrides)
         experiment = load_experiment(config, overrides)
+        absent = missing_data(experiment)
+        if absent:
+            print(f"  skipped: its dataset folder {absent} does not exist (run from the repository root, "
+                  "with ../shared/data beside it)")
+            continue
         run_ids = first_grid_point(experiment) if args.quick else [r.run_id for r in experiment.runs]
         print(f"  {config.relative_to(REPO)} {' '.join(overrides)}")
         # One run at a time when runs go one after the other, so that each one's end is reported.

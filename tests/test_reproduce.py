@@ -54,7 +54,25 @@ def test_overrides_per_mode(reproduce):
     full = reproduce.overrides_for(ablation, quick=False, extra=["seed=3"])
     assert full == ["seed=3"]  # the full mode's figure settings are in the config file itself
     quick = reproduce.overrides_for(ablation, quick=True, extra=[])
-    assert "log.snapshot_times_s=[6]" in quick and "trainer.max_time_s=6" in quick and "dataset.frames=32" in quick
+    assert "log.snapshot_times_s=[4]" in quick and "trainer.max_time_s=4" in quick and "dataset.frames=32" in quick
+
+
+def test_quick_overrides_fit_every_dataset(reproduce):
+    """Each experiment's --quick overrides are keys of its own dataset (TUM has no frames/supersample)."""
+    from nerfslam.config import load_experiment
+
+    for spec in reproduce.EXPERIMENTS:
+        experiment = load_experiment(reproduce.REPO / spec.config, reproduce.overrides_for(spec, True, []))
+        assert all(r.config.eval.max_views == 2 for r in experiment.runs), spec.name
+    tum = next(e for e in reproduce.EXPERIMENTS if e.name == "online_tum")
+    assert load_experiment(reproduce.REPO / tum.config, reproduce.overrides_for(tum, True, [])).runs[0].config.dataset.stop == 32
+
+
+def test_experiment_without_its_dataset_is_skipped(reproduce, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # ../shared/data/tum_fr3_teddy is not beside this folder
+    assert reproduce.main(["--only", "online_tum", "--out", str(tmp_path / "out"), "--no-figures"]) == 0
+    assert "skipped: its dataset folder ../shared/data/tum_fr3_teddy does not exist" in capsys.readouterr().out
+    assert not (tmp_path / "out" / "online_tum").exists()
 
 
 def test_missing_config_and_unknown_name(reproduce, tmp_path, capsys, monkeypatch):
