@@ -9,14 +9,23 @@ import pytest
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "reproduce_paper.py"
 
 
+def load_script(name: str):
+    """experiments/reproduce_paper.py as module ``name``, registered in sys.modules (the caller removes it)."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture(scope="module")
 def reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules[spec.name]
+    yield load_script("reproduce_paper")
+    del sys.modules["reproduce_paper"]
+
+
+PAPER_EXPERIMENTS = [e.name for e in load_script("reproduce_paper_at_collection").EXPERIMENTS]
+del sys.modules["reproduce_paper_at_collection"]
 
 
 def tiny_args(out, cache):
@@ -96,3 +105,25 @@ def test_config_files_hold_what_the_full_reproduction_adds_so_hashes_match(repro
         # what the figures need, at the full mode's snapshot times, is already in the file
         figures = load_experiment(config, [o.format(**reproduce.SNAPSHOT_TIMES["full"]) for o in spec.overrides])
         assert [r.config_hash for r in plain.runs] == [r.config_hash for r in figures.runs], spec.name
+
+
+NOT_REGENERATED = {"ablation_depth_oracle", "ablation_pose", "online", "online_tum"}
+"""Committed experiments still from before the current configs (issue #22 regenerates them next)."""
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="committed before the current configs"))
+    if n in NOT_REGENERATED else n for n in PAPER_EXPERIMENTS])
+def test_committed_results_are_the_configs_runs(reproduce, name):
+    """`nerfslam-exp conf/X.yaml --out results/X` skips every committed run of X: each run the config
+    expands to has a finished folder under results/X whose hash is the config's, and no stale run
+    folder of an older config sits beside it."""
+    from nerfslam.config import load_experiment
+    from nerfslam.engine.experiment import is_finished
+
+    spec = next(e for e in reproduce.EXPERIMENTS if e.name == name)
+    runs_dir = reproduce.REPO / "results" / name / "runs"
+    experiment = load_experiment(reproduce.REPO / spec.config)
+    unfinished = [r.run_id for r in experiment.runs if not is_finished(r, runs_dir / r.run_id)]
+    assert not unfinished, f"results/{name}: {unfinished} would rerun"
+    assert sorted(p.name for p in runs_dir.iterdir()) == sorted(r.run_id for r in experiment.runs), name
