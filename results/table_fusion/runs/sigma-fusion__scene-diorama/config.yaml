@@ -12,13 +12,12 @@ dataset:
   stride: 1
   width: 320
   height: 240
-  fps: 30.0
-  root: ''
   scene: diorama
   seed: 0
   frames: 200
   supersample: 4
   cache_dir: ''
+  fps: 30.0
 tracker:
   name: oracle
   poses: gt
@@ -38,6 +37,7 @@ tracker:
   outlier_fraction: 0.05
   outlier_max_ratio: 2.0
   outlier_flagged_fraction: 0.7
+  variance: model
   flow_threshold_px: 2.5
   flow_downsample: 4.0
   window: 8
@@ -53,9 +53,12 @@ mapper:
   weighting: inverse_variance
   max_sigma: null
 trainer:
+  mode: offline
   max_steps: 1000
   max_time_s: 0.0
-  frames_per_step: 0
+  frames_per_step: 1
+  realtime: false
+  realtime_policy: queue
   eval_every_steps: 0
   eval_every_s: 0.0
   progress: true
@@ -63,14 +66,18 @@ eval:
   protocols:
   - train_views
   - held_out
+  - novel_views
   width: 0
   height: 0
   held_out_stride: 10
   max_views: 10
   schedule_views: 4
+  mesh_metrics: true
+  mesh_resolution: 256
 log:
   tensorboard: false
   snapshot_frames: []
   snapshot_times_s: []
   save_keyframes: true
   save_mapper: true
+  save_mesh: false
