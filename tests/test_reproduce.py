@@ -9,23 +9,26 @@ import pytest
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "reproduce_paper.py"
 
 
-def load_script(name: str):
-    """experiments/reproduce_paper.py as module ``name``, registered in sys.modules (the caller removes it)."""
-    spec = importlib.util.spec_from_file_location(name, SCRIPT)
+def load_script():
+    """experiments/reproduce_paper.py as a module (registered in sys.modules only while the file runs:
+    its dataclasses look their module up then)."""
+    spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
     module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses look their module up while the file runs
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
+    del sys.modules[spec.name]
     return module
+
+
+SCRIPT_MODULE = load_script()
+PAPER_EXPERIMENTS = [e.name for e in SCRIPT_MODULE.EXPERIMENTS]
 
 
 @pytest.fixture(scope="module")
 def reproduce():
-    yield load_script("reproduce_paper")
+    sys.modules["reproduce_paper"] = SCRIPT_MODULE  # as when the script runs, for the tests' duration
+    yield SCRIPT_MODULE
     del sys.modules["reproduce_paper"]
-
-
-PAPER_EXPERIMENTS = [e.name for e in load_script("reproduce_paper_at_collection").EXPERIMENTS]
-del sys.modules["reproduce_paper_at_collection"]
 
 
 def tiny_args(out, cache):
