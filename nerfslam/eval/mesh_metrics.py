@@ -18,11 +18,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import igl
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
-from nerfslam.eval.point_triangle import nearest_candidate_distance
 from nerfslam.geometry.camera import Intrinsics
 
 if TYPE_CHECKING:
@@ -33,8 +32,8 @@ SAMPLES = 100_000
 RATIO_THRESHOLD_M = 0.05
 """A ground-truth point counts as completed when the reconstruction is within this distance."""
 MAX_EDGE_M = 0.05
-"""Meshes are subdivided (the surface unchanged) until no edge is longer; keeps the candidate search
-of :func:`surface_distances` local, and the visibility culling of the ground truth fine-grained."""
+"""The ground truth is subdivided (the surface unchanged) until no edge is longer, so that the
+visibility culling of :func:`seen_ground_truth` is fine-grained."""
 SEED = 0
 """Seed of the surface sampling."""
 
@@ -47,32 +46,15 @@ def subdivided(mesh: trimesh.Trimesh, max_edge: float = MAX_EDGE_M) -> trimesh.T
 
 
 def surface_distances(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
-    """Distance ``(N,)`` from each of ``points (N, 3)`` to the nearest point of ``mesh``'s surface.
-
-    Exact: candidate faces are those whose centroid is among the ``k`` nearest; the answer is final
-    for a point once the ``k``-th centroid is farther than the best face found plus the largest
-    centroid-to-corner radius (no face left out can then be nearer); the others are retried with a
-    larger ``k``.  Local and fast when the faces are small (see :func:`subdivided`).
-    """
+    """Distance ``(N,)`` from each of ``points (N, 3)`` to the nearest point of ``mesh``'s surface
+    (exact: libigl's AABB tree over the faces, so a point far from every face costs a few box tests,
+    not a search through every face near its distance)."""
     if len(mesh.faces) == 0:
         raise ValueError("surface_distances: the mesh has no faces")
-    points = np.asarray(points, dtype=np.float64)
-    triangles = np.asarray(mesh.triangles, dtype=np.float64)
-    centroids = triangles.mean(axis=1)
-    reach = float(np.linalg.norm(triangles - centroids[:, None], axis=-1).max())
-    tree = cKDTree(centroids)
-    out = np.full(len(points), np.inf)
-    pending = np.arange(len(points))
-    k = min(8, len(triangles))
-    while len(pending):
-        centroid_dist, faces = tree.query(points[pending], k=k, workers=-1)
-        centroid_dist, faces = centroid_dist.reshape(len(pending), k), faces.reshape(len(pending), k)
-        best = nearest_candidate_distance(points[pending], triangles, faces.astype(np.int64))
-        final = (centroid_dist[:, -1] - reach >= best) | (k == len(triangles))
-        out[pending[final]] = best[final]
-        pending = pending[~final]
-        k = min(4 * k, len(triangles))
-    return out
+    squared, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(points, dtype=np.float64),
+                                                    np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+                                                    np.ascontiguousarray(mesh.faces, dtype=np.int64))
+    return np.sqrt(squared)
 
 
 def sample_surface(mesh: trimesh.Trimesh, count: int = SAMPLES, seed: int = SEED) -> np.ndarray:
@@ -91,8 +73,8 @@ def mesh_metrics(reconstruction: trimesh.Trimesh, ground_truth: trimesh.Trimesh,
     gt_points = sample_surface(ground_truth, samples)
     if len(reconstruction.faces) == 0:
         return {"accuracy_cm": float("nan"), "completion_cm": float("inf"), "completion_ratio": 0.0}
-    accuracy = surface_distances(sample_surface(reconstruction, samples), subdivided(ground_truth))
-    completion = surface_distances(gt_points, subdivided(reconstruction))
+    accuracy = surface_distances(sample_surface(reconstruction, samples), ground_truth)
+    completion = surface_distances(gt_points, reconstruction)
     return {"accuracy_cm": 100.0 * float(accuracy.mean()), "completion_cm": 100.0 * float(completion.mean()),
             "completion_ratio": 100.0 * float((completion < threshold_m).mean())}
 

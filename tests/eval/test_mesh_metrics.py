@@ -1,35 +1,32 @@
 """Mesh accuracy, completion and completion ratio: exact point-to-surface distances checked against
-trimesh and brute force, and the metrics against analytic values on spheres."""
+brute force, and the metrics against analytic values on spheres."""
 
 import numpy as np
 import pytest
 import trimesh
 
 from nerfslam.eval.mesh_metrics import mesh_metrics, subdivided, surface_distances
-from nerfslam.eval.point_triangle import nearest_candidate_distance
 
 
-def test_point_triangle_distance_matches_trimesh_including_degenerate_triangles():
-    rng = np.random.default_rng(0)
-    triangles = rng.normal(size=(3000, 3, 3))
-    triangles[:30, 2] = triangles[:30, 1]  # zero-area: two corners coincide
-    triangles[30:60, 2] = 0.5 * (triangles[30:60, 0] + triangles[30:60, 1])  # zero-area: collinear
-    points = rng.normal(size=(3000, 3)) * 2
-    mine = nearest_candidate_distance(points, triangles, np.arange(3000)[:, None])
-    reference = np.linalg.norm(trimesh.triangles.closest_point(triangles, points) - points, axis=1)
-    np.testing.assert_allclose(mine, reference, atol=1e-12)
+def _brute_force_distances(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """``(N,)`` distance from each point to its nearest triangle, trying every triangle (trimesh)."""
+    pairs_p = np.repeat(points, len(triangles), axis=0)
+    pairs_t = np.tile(triangles, (len(points), 1, 1))
+    gaps = np.linalg.norm(trimesh.triangles.closest_point(pairs_t, pairs_p) - pairs_p, axis=1)
+    return gaps.reshape(len(points), len(triangles)).min(axis=1)
 
 
 def test_surface_distances_equal_brute_force_over_every_face():
-    """The k-nearest-centroid search with its stopping rule finds the same face as trying them all,
-    for points near the surface and far from it."""
-    mesh = subdivided(trimesh.creation.box(extents=(1.0, 0.6, 0.3)), max_edge=0.1)
+    """For points near the surface and far from it, and faces of zero area among them."""
     rng = np.random.default_rng(1)
-    points = np.concatenate([mesh.sample(500, seed=2) + rng.normal(scale=0.02, size=(500, 3)),
-                             rng.uniform(-2, 2, size=(200, 3))])
-    every_face = np.tile(np.arange(len(mesh.faces)), (len(points), 1))
-    brute = nearest_candidate_distance(points, np.asarray(mesh.triangles), every_face)
-    np.testing.assert_allclose(surface_distances(points, mesh), brute, atol=1e-12)
+    box = subdivided(trimesh.creation.box(extents=(1.0, 0.6, 0.3)), max_edge=0.2)
+    triangles = np.concatenate([box.triangles, rng.normal(size=(40, 3, 3))])
+    triangles[-20:, 2] = triangles[-20:, 1]  # zero-area: two corners coincide
+    triangles[-40:-20, 2] = 0.5 * (triangles[-40:-20, 0] + triangles[-40:-20, 1])  # zero-area: collinear
+    mesh = trimesh.Trimesh(triangles.reshape(-1, 3), np.arange(3 * len(triangles)).reshape(-1, 3), process=False)
+    points = np.concatenate([box.sample(300, seed=2) + rng.normal(scale=0.02, size=(300, 3)),
+                             rng.uniform(-4, 4, size=(200, 3))])
+    np.testing.assert_allclose(surface_distances(points, mesh), _brute_force_distances(points, triangles), atol=1e-12)
 
 
 @pytest.fixture(scope="module")
