@@ -241,7 +241,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help=f"run only this experiment (repeatable): {', '.join(e.name for e in EXPERIMENTS)}")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="dotted override applied to every run, after the mode's (repeatable)")
-    p.add_argument("--jobs", type=int, default=1, help="runs in parallel, each in its own process (0: in this process)")
+    p.add_argument("--jobs", type=int, help="runs in parallel, each in its own process on its share of the cores "
+                   "(0: in this process); default 1, and under --quick as many as torch has threads: quick runs "
+                   "are smoke tests, while a full run budgeted in seconds of mapping must not share its cores")
     p.add_argument("--force", action="store_true", help="rerun finished runs")
     p.add_argument("--no-figures", action="store_true", help="run the experiments only")
     return p.parse_args(argv)
@@ -253,6 +255,10 @@ def main(argv: list[str] | None = None) -> int:
     from nerfslam.engine.experiment import run_experiment
 
     args = parse_args(argv)
+    if args.jobs is None:
+        import torch
+
+        args.jobs = torch.get_num_threads() if args.quick else 1
     known = {e.name for e in EXPERIMENTS}
     unknown = [n for n in args.only if n not in known]
     if unknown:

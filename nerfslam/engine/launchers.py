@@ -1,8 +1,8 @@
 """Launchers: every one calls :func:`nerfslam.engine.run.run` for each run, and reports which failed.
 
-- ``local``: each run in a fresh process (``jobs`` at a time), so that a crash, a leak or a
-  segfault in one run cannot take its siblings down and each run's peak memory is its own;
-  ``jobs=0`` runs in this process instead (for debuggers).
+- ``local``: each run in a fresh process (``jobs`` at a time, each on its :func:`share_of_cores`),
+  so that a crash, a leak or a segfault in one run cannot take its siblings down and each run's peak
+  memory is its own; ``jobs=0`` runs in this process instead (for debuggers).
 - ``submitit``: one job per run through submitit (SLURM, or its local executor).
 """
 
@@ -16,10 +16,12 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 from nerfslam.atomic import atomic_write
 from nerfslam.config.sweep import RunSpec
 from nerfslam.engine import run_folder
-from nerfslam.engine.run import run
+from nerfslam.engine.run import run, set_threads
 
 LAUNCHERS = ("local", "submitit")
 INTERRUPTED = 130
@@ -41,8 +43,17 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
-def _child(spec: RunSpec, run_dir: Path, index: int, count: int) -> None:
+def share_of_cores(jobs: int) -> int:
+    """Threads of each of ``jobs`` runs at once (for :func:`~nerfslam.engine.run.set_threads`): torch's
+    default thread count (the cores it found) shared out, at least one each, so that parallel runs
+    do not oversubscribe the cores; 0 (the defaults) for a run alone.  A run whose config sets
+    ``threads`` keeps its own."""
+    return max(1, torch.get_num_threads() // jobs) if jobs > 1 else 0
+
+
+def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int) -> None:
     _die_with_parent()
+    set_threads(threads)
     try:
         run(spec, run_dir, index, count)
         code = 0
@@ -102,7 +113,8 @@ def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcom
         while pending or active:
             while pending and len(active) < jobs:
                 index, (spec, run_dir) = pending.pop(0)
-                process = context.Process(target=_child, args=(spec, run_dir, index, count), name=spec.run_id)
+                process = context.Process(target=_child, args=(spec, run_dir, index, count, share_of_cores(jobs)),
+                                          name=spec.run_id)
                 process.start()
                 active.append((process, spec, run_dir))
             for item in list(active):

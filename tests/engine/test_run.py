@@ -4,6 +4,7 @@ import csv
 import json
 
 import pytest
+import torch
 
 import toy_components  # noqa: F401
 from nerfslam.config import load_experiment
@@ -90,6 +91,15 @@ def test_crash_of_a_run_process_is_contained(experiment, tmp_path):
     assert [o.ok for o in outcomes] == [False, True]
     assert "exit code 3" in outcomes[0].message
     assert (tmp_path / "out" / "runs" / exp.runs[1].run_id / "results.json").is_file()
+
+
+def test_parallel_runs_share_the_cores(experiment, tmp_path):
+    """Two runs at once each take half of torch's threads (what their results.json records), not all."""
+    exp = load_experiment(experiment)
+    run_experiment(exp, tmp_path / "out", jobs=2, echo=lambda *_: None)
+    used = {json.loads((tmp_path / "out" / "runs" / r.run_id / "results.json").read_text())["hardware"]["threads"]
+            for r in exp.runs}
+    assert used == {max(1, torch.get_num_threads() // 2)}
 
 
 def test_rerun_skips_finished_and_force_reruns(experiment, tmp_path):

@@ -1,6 +1,7 @@
 """A radiance field's surface as a vertex-coloured mesh: its keyframe renders fused into a TSDF.
 
-Each keyframe is rendered from its (refined) pose at :data:`RENDER_WIDTH` pixels across; the rendered
+Each keyframe is rendered from its (refined) pose at :data:`PIXELS_PER_VOXEL` pixels across per voxel
+of the volume's longest side (at most its own width); the rendered
 depths and colours are fused into a TSDF over the field's box (TSDF-Fusion's own volume, every pixel
 weighted alike) and meshed by marching cubes.
 
@@ -25,9 +26,10 @@ from nerfslam.interfaces import Render
 from nerfslam.mapping.fusion.grid import TSDFVolume
 from nerfslam.mapping.fusion.meshing import extract_mesh
 
-RENDER_WIDTH = 160
-"""Keyframes are rendered at this width at most (intrinsics scaled): at 256 voxels over a room a
-pixel then covers about one voxel at the usual depths, and rendering stays a few seconds."""
+PIXELS_PER_VOXEL = 0.625
+"""Render width per voxel along the volume's longest side (intrinsics scaled): 160 pixels at 256
+voxels, where a pixel covers about one voxel of a room at the usual depths and rendering stays a
+few seconds; a coarser volume needs proportionally fewer pixels."""
 TRUNCATION_VOXELS = 4.0
 """TSDF truncation: the renders are exact copies of one surface, so a few voxels suffice."""
 
@@ -35,10 +37,11 @@ TRUNCATION_VOXELS = 4.0
 def fused_renders_mesh(render: Callable[[torch.Tensor, Intrinsics], Render], c2w: torch.Tensor,
                        intrinsics: Intrinsics, bounds: np.ndarray, resolution: int) -> trimesh.Trimesh:
     """Fuse ``render``'s depth and colour from each of ``c2w (K, 4, 4)`` (seen with ``intrinsics``,
-    scaled down to :data:`RENDER_WIDTH`) into a TSDF of ``resolution`` voxels along the longest side
-    of ``bounds (2, 3)``, and mesh it (RGBA vertex colours, the frame of ``c2w``)."""
-    if intrinsics.width > RENDER_WIDTH:
-        intrinsics = intrinsics.scaled(RENDER_WIDTH, max(1, round(intrinsics.height * RENDER_WIDTH / intrinsics.width)))
+    scaled down to :data:`PIXELS_PER_VOXEL` times ``resolution``) into a TSDF of ``resolution`` voxels
+    along the longest side of ``bounds (2, 3)``, and mesh it (RGBA vertex colours, the frame of ``c2w``)."""
+    width = max(1, round(PIXELS_PER_VOXEL * resolution))
+    if intrinsics.width > width:
+        intrinsics = intrinsics.scaled(width, max(1, round(intrinsics.height * width / intrinsics.width)))
     volume = TSDFVolume(bounds, resolution, TRUNCATION_VOXELS, weight_dropoff=True)
     ones = torch.ones(intrinsics.height, intrinsics.width)
     for pose in c2w:
