@@ -50,8 +50,9 @@ class PaperExperiment:
 SNAPSHOT_TIMES = {"full": {"fig5_s": 60, "fig6_s": 120}, "quick": {"fig5_s": 2, "fig6_s": 4}}
 """Mapping seconds at which Fig. 5 and Fig. 6 show the renders (the paper: 60 s and 120 s)."""
 
-QUICK_EVAL = ("eval.max_views=2", "eval.mesh_resolution=64")
-"""Every experiment under ``--quick``: two views per protocol, a coarse mesh."""
+QUICK_EVAL = ("eval.max_views=1", "eval.mesh_resolution=64")
+"""Every experiment under ``--quick``: one view per protocol, a coarse mesh (rendering is most of a
+quick run)."""
 
 QUICK_SYNTHETIC = ("dataset.frames=32", "dataset.width=160", "dataset.height=120", "dataset.supersample=1",
                    *QUICK_EVAL)

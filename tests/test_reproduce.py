@@ -75,7 +75,7 @@ def test_quick_overrides_fit_every_dataset(reproduce):
 
     for spec in reproduce.EXPERIMENTS:
         experiment = load_experiment(reproduce.REPO / spec.config, reproduce.overrides_for(spec, True, []))
-        assert all(r.config.eval.max_views == 2 for r in experiment.runs), spec.name
+        assert all(r.config.eval.max_views == 1 for r in experiment.runs), spec.name
     tum = next(e for e in reproduce.EXPERIMENTS if e.name == "online_tum")
     assert load_experiment(reproduce.REPO / tum.config, reproduce.overrides_for(tum, True, [])).runs[0].config.dataset.stop == 32
 
@@ -110,13 +110,7 @@ def test_config_files_hold_what_the_full_reproduction_adds_so_hashes_match(repro
         assert [r.config_hash for r in plain.runs] == [r.config_hash for r in figures.runs], spec.name
 
 
-NOT_REGENERATED = {"ablation_depth_oracle", "ablation_pose", "online", "online_tum"}
-"""Committed experiments still from before the current configs (issue #22 regenerates them next)."""
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="committed before the current configs"))
-    if n in NOT_REGENERATED else n for n in PAPER_EXPERIMENTS])
+@pytest.mark.parametrize("name", PAPER_EXPERIMENTS)
 def test_committed_results_are_the_configs_runs(reproduce, name):
     """`nerfslam-exp conf/X.yaml --out results/X` skips every committed run of X: each run the config
     expands to has a finished folder under results/X whose hash is the config's, and no stale run

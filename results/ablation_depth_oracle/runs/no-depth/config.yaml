@@ -13,13 +13,12 @@ dataset:
   stride: 1
   width: 320
   height: 240
-  fps: 30.0
-  root: ''
   scene: diorama
   seed: 0
   frames: 200
   supersample: 4
   cache_dir: ''
+  fps: 30.0
 tracker:
   name: oracle
   poses: gt
@@ -39,6 +38,7 @@ tracker:
   outlier_fraction: 0.05
   outlier_max_ratio: 2.0
   outlier_flagged_fraction: 0.7
+  variance: model
   flow_threshold_px: 2.5
   flow_downsample: 4.0
   window: 8
@@ -74,7 +74,7 @@ mapper:
   color_layers: 2
   geo_feature_dim: 15
   sh_degree: 4
-  mlp_precision: bfloat16
+  mlp_precision: auto
   min_sample_weight: 0.0001
   near: 0.05
   bounds_padding: 0.05
@@ -86,11 +86,16 @@ mapper:
   occupancy_alpha_threshold: 0.01
   min_transmittance: 0.0001
   render_chunk: 4096
+  render_skip_alpha: 0.001
+  render_grid_resolution: 64
   min_opacity: 0.05
 trainer:
+  mode: offline
   max_steps: 100000
   max_time_s: 120.0
-  frames_per_step: 0
+  frames_per_step: 1
+  realtime: false
+  realtime_policy: queue
   eval_every_steps: 0
   eval_every_s: 20.0
   progress: true
@@ -98,11 +103,14 @@ eval:
   protocols:
   - train_views
   - held_out
+  - novel_views
   width: 0
   height: 0
   held_out_stride: 5
   max_views: 8
   schedule_views: 2
+  mesh_metrics: true
+  mesh_resolution: 256
 log:
   tensorboard: false
   snapshot_frames: []
@@ -110,3 +118,4 @@ log:
   - 120.0
   save_keyframes: true
   save_mapper: true
+  save_mesh: false

@@ -13,17 +13,17 @@ dataset:
   stride: 1
   width: 320
   height: 240
-  fps: 30.0
-  root: ''
   scene: diorama
   seed: 0
   frames: 200
   supersample: 4
   cache_dir: ''
+  fps: 30.0
 tracker:
   name: dense_ba
   ba_downsample: 4
   window: 8
+  fixed_keyframes: 4
   neighbors: 2
   keyframe_flow_px: 2.5
   iterations: 4
@@ -32,10 +32,13 @@ tracker:
   final_iterations: 8
   init_min_parallax_deg: 1.0
   init_max_flow_px: 12.0
+  init_min_consistent: 0.5
   init_top_fraction: 0.3
+  init_subsets: 4
+  init_max_disagreement_deg: 30.0
   flow_noise_px: 0.25
   ba:
-    huber_px: 1.0
+    huber_px: 0.25
     depth_prior: 0.01
     scale_prior: 1000000.0
     lm_lambda: 0.0001
@@ -79,7 +82,7 @@ mapper:
   color_layers: 2
   geo_feature_dim: 15
   sh_degree: 4
-  mlp_precision: bfloat16
+  mlp_precision: auto
   min_sample_weight: 0.0001
   near: 0.05
   bounds_padding: 0.05
@@ -91,11 +94,16 @@ mapper:
   occupancy_alpha_threshold: 0.01
   min_transmittance: 0.0001
   render_chunk: 4096
+  render_skip_alpha: 0.001
+  render_grid_resolution: 64
   min_opacity: 0.05
 trainer:
+  mode: offline
   max_steps: 100000
   max_time_s: 120.0
-  frames_per_step: 0
+  frames_per_step: 1
+  realtime: false
+  realtime_policy: queue
   eval_every_steps: 0
   eval_every_s: 20.0
   progress: true
@@ -103,11 +111,14 @@ eval:
   protocols:
   - train_views
   - held_out
+  - novel_views
   width: 0
   height: 0
   held_out_stride: 5
   max_views: 8
   schedule_views: 2
+  mesh_metrics: true
+  mesh_resolution: 256
 log:
   tensorboard: false
   snapshot_frames: []
@@ -115,3 +126,4 @@ log:
   - 60.0
   save_keyframes: false
   save_mapper: true
+  save_mesh: false

@@ -23,6 +23,7 @@ tracker:
   name: dense_ba
   ba_downsample: 4
   window: 8
+  fixed_keyframes: 4
   neighbors: 2
   keyframe_flow_px: 2.5
   iterations: 4
@@ -37,7 +38,7 @@ tracker:
   init_max_disagreement_deg: 30.0
   flow_noise_px: 0.25
   ba:
-    huber_px: 1.0
+    huber_px: 0.25
     depth_prior: 0.01
     scale_prior: 1000000.0
     lm_lambda: 0.0001
