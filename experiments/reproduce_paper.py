@@ -243,7 +243,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="dotted override applied to every run, after the mode's (repeatable)")
     p.add_argument("--jobs", type=int, help="runs in parallel, each in its own process on its share of the cores "
-                   "(0: in this process); default 1, and under --quick as many as torch has threads: quick runs "
+                   "(0: in this process); default 1, and under --quick one per core: quick runs "
                    "are smoke tests, while a full run budgeted in seconds of mapping must not share its cores")
     p.add_argument("--force", action="store_true", help="rerun finished runs")
     p.add_argument("--no-figures", action="store_true", help="run the experiments only")
@@ -254,12 +254,11 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(REPO))
     from nerfslam.config import load_experiment
     from nerfslam.engine.experiment import run_experiment
+    from nerfslam.engine.launchers import available_cores
 
     args = parse_args(argv)
     if args.jobs is None:
-        import torch
-
-        args.jobs = torch.get_num_threads() if args.quick else 1
+        args.jobs = available_cores() if args.quick else 1
     known = {e.name for e in EXPERIMENTS}
     unknown = [n for n in args.only if n not in known]
     if unknown:

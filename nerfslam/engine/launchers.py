@@ -43,12 +43,16 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
+def available_cores() -> int:
+    """The cores runs share: torch's default intra-op thread count (the cores it found)."""
+    return torch.get_num_threads()
+
+
 def share_of_cores(jobs: int) -> int:
-    """Threads of each of ``jobs`` runs at once (for :func:`~nerfslam.engine.run.set_threads`): torch's
-    default thread count (the cores it found) shared out, at least one each, so that parallel runs
-    do not oversubscribe the cores; 0 (the defaults) for a run alone.  A run whose config sets
-    ``threads`` keeps its own."""
-    return max(1, torch.get_num_threads() // jobs) if jobs > 1 else 0
+    """Threads of each of ``jobs`` runs at once (for :func:`~nerfslam.engine.run.set_threads`): the
+    :func:`available_cores` shared out, at least one each, so that parallel runs do not oversubscribe
+    them; 0 (the defaults) for a run alone.  A run whose config sets ``threads`` keeps its own."""
+    return max(1, available_cores() // jobs) if jobs > 1 else 0
 
 
 def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int) -> None:
