@@ -73,84 +73,55 @@ class BAOptions:
 
 @dataclasses.dataclass
 class Projection:
-    """Projections of ``S`` (edge, pixel) observations into their edges' target keyframes."""
+    """Every source pixel of every edge projected into the edge's target keyframe, component-major
+    (``(E, 3, n)`` rather than ``(E, n, 3)``: the Jacobians are written per component, and each
+    component is then one contiguous ``(E, n)`` plane)."""
 
-    uv: torch.Tensor
-    """``(S, 2)`` projected pixel coordinates."""
     q: torch.Tensor
-    """``(S, 3)`` homogeneous point in the target camera."""
-    p_world: torch.Tensor
-    """``(S, 3)`` ``R_i f + rho t_i``."""
+    """``(E, 3, n)`` homogeneous point in the target camera, ``R_j^T (R_i f + rho (t_i - t_j))``
+    (the point in camera ``j`` times ``rho``)."""
+    dq_drho: torch.Tensor
+    """``(E, 3)`` ``R_j^T (t_i - t_j)``, the derivative of ``q`` in ``rho``."""
     rho: torch.Tensor
-    """``(S,)`` inverse depth of the source pixel."""
+    """``(E, n)`` inverse depth of the source pixel."""
+    uv: torch.Tensor
+    """``(E, 2, n)`` projected pixel coordinates (meaningless where not ``valid``)."""
     valid: torch.Tensor
-    """``(S,)`` bool, the point lies in front of the target camera."""
+    """``(E, n)`` bool, the point lies in front of the target camera."""
 
 
-@dataclasses.dataclass
-class Observations:
-    """The (edge, pixel) pairs of :class:`Edges` with a positive weight, flattened: only these enter
-    the BA (a zero-weight target adds nothing to the cost or the normal equations).
-
-    Attributes:
-        edge: ``(S,)`` int64 edge index.
-        pixel: ``(S,)`` int64 pixel index in the source keyframe.
-        target: ``(S, 2)`` flow target.
-        weight: ``(S,)`` confidence.
-    """
-
-    edge: torch.Tensor
-    pixel: torch.Tensor
-    target: torch.Tensor
-    weight: torch.Tensor
-
-    @staticmethod
-    def of(edges: Edges, everything: bool = False) -> "Observations":
-        """The positive-weight observations of ``edges`` (all of them with ``everything``)."""
-        mask = torch.ones_like(edges.weights, dtype=torch.bool) if everything else edges.weights > 0
-        edge, pixel = torch.nonzero(mask, as_tuple=True)
-        return Observations(edge, pixel, edges.targets[edge, pixel], edges.weights[edge, pixel])
-
-
-def project_observations(
-    poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, obs: Observations, intr: Intrinsics
-) -> Projection:
-    """Project the source pixels of ``obs`` (poses ``(K, 4, 4)`` camera-to-world, ``inv_depth (K, n)``,
-    ``rays (n, 3)`` of the BA grid with intrinsics ``intr``)."""
+def project_edges(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics) -> Projection:
+    """Project every source pixel of ``edges`` (poses ``(K, 4, 4)`` camera-to-world, ``inv_depth
+    (K, n)``, ``rays (n, 3)`` of the BA grid with intrinsics ``intr``), in ``inv_depth``'s dtype."""
     poses = poses.to(inv_depth.dtype)
     R, t = poses[:, :3, :3], poses[:, :3, 3]
-    n = rays.shape[0]
-    src = edges.ii[obs.edge]
-    rho = inv_depth[src, obs.pixel]
-    # The rotations act on the whole grid at once, as batched products, and each observation only
-    # gathers its row: R_i f per keyframe, and (R_j^T R_i) f per edge.
-    world_rays = (rays @ R.transpose(1, 2)).reshape(-1, 3)  # (K n, 3)
-    p_world = world_rays[src * n + obs.pixel] + rho[:, None] * t[src]
     Rj_T = R[edges.jj].transpose(1, 2)
-    edge_rays = (rays @ (Rj_T @ R[edges.ii]).transpose(1, 2)).reshape(-1, 3)  # (E n, 3)
     baseline = (Rj_T @ (t[edges.ii] - t[edges.jj])[:, :, None])[:, :, 0]  # (E, 3): R_j^T (t_i - t_j)
-    # q = R_j^T (p_w - rho t_j) = (R_j^T R_i) f + rho R_j^T (t_i - t_j) = rho * (point in camera j):
-    # its depth there is q_z / rho.
-    q = edge_rays[obs.edge * n + obs.pixel] + rho[:, None] * baseline[obs.edge]
-    valid = q[:, 2] > 1e-2 * rho
-    z = torch.where(valid, q[:, 2], torch.ones_like(q[:, 2]))
-    uv = torch.stack([intr.fx * q[:, 0] / z + intr.cx, intr.fy * q[:, 1] / z + intr.cy], dim=-1)
-    return Projection(uv, q, p_world, rho, valid)
+    rho = inv_depth[edges.ii]
+    q = (Rj_T @ R[edges.ii]) @ rays.T + rho[:, None, :] * baseline[:, :, None]
+    x, y, z = q.unbind(1)
+    valid = z > 1e-2 * rho
+    inv_z = 1.0 / torch.where(valid, z, torch.ones_like(z))
+    uv = torch.stack([intr.fx * x * inv_z + intr.cx, intr.fy * y * inv_z + intr.cy], dim=1)
+    return Projection(q, baseline, rho, uv, valid)
 
 
 def project(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics) -> torch.Tensor:
     """Where every source pixel of ``edges`` projects: ``(E, n, 2)`` (e.g. to make exact flow targets)."""
-    obs = Observations.of(edges, everything=True)
-    return project_observations(poses, inv_depth, rays, edges, obs, intr).uv.view(len(edges), -1, 2)
+    return project_edges(poses, inv_depth, rays, edges, intr).uv.transpose(1, 2)
 
 
-def _robust_weights(residual: torch.Tensor, obs: Observations, valid: torch.Tensor, huber: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """IRLS weights ``(S,)`` (confidence times Huber) and the robust cost of each residual."""
-    norm = residual.norm(dim=-1)
-    huber_w = torch.where(norm <= huber, torch.ones_like(norm), huber / norm.clamp_min(1e-12))
-    cost = torch.where(norm <= huber, 0.5 * norm**2, huber * (norm - 0.5 * huber))
-    conf = obs.weight * valid
-    return conf * huber_w, conf * cost
+def _residuals(edges: Edges, proj: Projection, huber: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Flow residuals ``target - uv`` ``(E, 2, n)`` (0 where a target has no weight), their IRLS
+    weights ``(E, n)`` (confidence times Huber; 0 behind the camera) and robust costs ``(E, n)``."""
+    observed = edges.weights > 0
+    residual = torch.where(observed[:, None, :], edges.targets.to(proj.uv.dtype).transpose(1, 2) - proj.uv, 0.0)
+    norm = residual.norm(dim=1)
+    inlier = norm <= huber
+    huber_w = torch.where(inlier, torch.ones_like(norm), huber / norm.clamp_min(1e-12))
+    cost = torch.where(inlier, 0.5 * norm**2, huber * (norm - 0.5 * huber))
+    conf = edges.weights.to(norm.dtype) * proj.valid
+    return residual, conf * huber_w, conf * cost
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,54 +196,49 @@ def linearize(
         actually had.
     """
     K, n = inv_depth.shape
+    num_edges = len(edges)
     device, dtype = inv_depth.device, inv_depth.dtype
     acc = torch.float64  # the system is accumulated in float64 whatever the per-pixel precision
-    obs = Observations.of(edges)
-    proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
-    residual = obs.target.to(dtype) - proj.uv
-    w, cost = _robust_weights(residual, obs, proj.valid, options.huber_px)
+    proj = project_edges(poses, inv_depth, rays, edges, intr)
+    residual, w, cost = _residuals(edges, proj, options.huber_px)
 
-    # Rows of dpi/dq R_j^T, with c_k the columns of R_j: d_u = fx/z (c_0 - x/z c_2), d_v likewise.
-    x, y, z = proj.q.unbind(-1)
-    inv_z = 1.0 / torch.where(proj.valid, z, torch.ones_like(z))
-    Rj = poses[edges.jj, :3, :3].to(dtype).reshape(-1, 9)[obs.edge].view(-1, 3, 3)
-    c0, c1, c2 = Rj[:, :, 0], Rj[:, :, 1], Rj[:, :, 2]
-    d_u = (intr.fx * inv_z)[:, None] * (c0 - (x * inv_z)[:, None] * c2)
-    d_v = (intr.fy * inv_z)[:, None] * (c1 - (y * inv_z)[:, None] * c2)
-    D = torch.stack([d_u, d_v], dim=1)  # (S, 2, 3)
-    # With A = [[p_w]_x; rho I] (6 x 3), a residual row's pose Jacobian is A d = (p_w x d, rho d).
+    # Jacobians in the target camera's frame, one (E, n) plane per component. The rows of dpi/dq are
+    # e_u = fx/z (1, 0, -x/z) and e_v = fy/z (0, 1, -y/z); with P = R_j^T p_w = q + rho R_j^T t_j, a
+    # row's Jacobian in the world twist of pose i is B (P x e, rho e) with B = diag(R_j, R_j), and in
+    # the inverse depth e . dq/drho.
+    Rj = poses[edges.jj, :3, :3].to(dtype)
+    x, y, z = proj.q.unbind(1)
     rho = proj.rho
-    p_w = proj.p_world[:, None, :].expand_as(D)
-    J_pose = torch.cat([torch.cross(p_w, D, dim=-1), rho[:, None, None] * D], dim=-1)  # (S, 2, 6)
-    dt = (poses[edges.ii, :3, 3] - poses[edges.jj, :3, 3]).to(dtype)[obs.edge]
-    J_depth = (D * dt[:, None, :]).sum(-1)  # (S, 2)
+    inv_z = 1.0 / torch.where(proj.valid, z, torch.ones_like(z))
+    xz, yz = x * inv_z, y * inv_z
+    a_u, a_v = intr.fx * inv_z, intr.fy * inv_z
+    Px, Py, Pz = (proj.q + rho[:, None, :] * (Rj.transpose(1, 2) @ poses[edges.jj, :3, 3:].to(dtype))).unbind(1)
+    zero = torch.zeros_like(rho)
+    J_u = a_u[:, None, :] * torch.stack([-Py * xz, Pz + Px * xz, -Py, rho, zero, -rho * xz], dim=1)  # (E, 6, n)
+    J_v = a_v[:, None, :] * torch.stack([-(Pz + Py * yz), Px * yz, Px, zero, rho, -rho * yz], dim=1)
+    b = proj.dq_drho
+    Jd_u = a_u * (b[:, 0, None] - xz * b[:, 2, None])  # (E, n)
+    Jd_v = a_v * (b[:, 1, None] - yz * b[:, 2, None])
+    r_u, r_v = residual.unbind(1)
 
-    num_edges = len(edges)
-    # H per edge as one large batched product: observations scattered back into (E, 2n, 6).
-    weighted = torch.zeros(num_edges, n, 2, 6, dtype=dtype, device=device)
-    weighted[obs.edge, obs.pixel] = w.sqrt()[:, None, None] * J_pose
-    weighted = weighted.view(num_edges, 2 * n, 6)
-    H_edge = (weighted.transpose(1, 2) @ weighted).to(acc)  # (E, 6, 6)
-    # The depth-coupling and gradient terms need only sum_r w (J_depth_r or r_r) d_r per observation.
-    wJd = w[:, None] * J_depth
-    m_depth = (wJd[..., None] * D).sum(1)  # (S, 3)
-    m_res = ((w[:, None] * residual)[..., None] * D).sum(1)
-    E_obs = torch.cat([torch.cross(proj.p_world, m_depth, dim=-1), rho[:, None] * m_depth], dim=-1)  # (S, 6)
-    g_obs = torch.cat([torch.cross(proj.p_world, m_res, dim=-1), rho[:, None] * m_res], dim=-1)
-    g_edge = torch.zeros(num_edges, 6, dtype=dtype, device=device).index_add_(0, obs.edge, g_obs).to(acc)
+    B = torch.zeros(num_edges, 6, 6, dtype=acc, device=device)
+    B[:, :3, :3] = B[:, 3:, 3:] = Rj.to(acc)
+    sqrt_w = w.sqrt()[:, None, :]
+    weighted = torch.cat([J_u * sqrt_w, J_v * sqrt_w], dim=2)  # (E, 6, 2n)
+    H_edge = B @ (weighted @ weighted.transpose(1, 2)).to(acc) @ B.transpose(1, 2)  # (E, 6, 6)
+    g_edge = B @ (J_u @ (w * r_u)[:, :, None] + J_v @ (w * r_v)[:, :, None]).to(acc)  # (E, 6, 1)
+    wJd_u, wJd_v = w * Jd_u, w * Jd_v
+    E_edge = (B.to(dtype) @ (J_u * wJd_u[:, None, :] + J_v * wJd_v[:, None, :])).transpose(1, 2)  # (E, n, 6)
 
-    # Sums over observations: flat index_add_ into (K n) rows.
-    src_pixel = edges.ii[obs.edge] * n + obs.pixel
-    p = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * J_depth).sum(-1)).view(K, n)
+    p = torch.zeros(K, n, dtype=dtype, device=device).index_add_(0, edges.ii, wJd_u * Jd_u + wJd_v * Jd_v)
     informed = int((p > 0).sum())
     p = options.depth_prior + p.to(acc)
-    g_depth = torch.zeros(K * n, dtype=dtype, device=device).index_add_(0, src_pixel, (wJd * residual).sum(-1))
-    g_depth = g_depth.view(K, n).to(acc)
+    g_depth = torch.zeros(K, n, dtype=dtype, device=device).index_add_(0, edges.ii, wJd_u * r_u + wJd_v * r_v).to(acc)
 
     free = free_index(gauge.fixed.to(device))
     N = int((free >= 0).sum())
-    redundancy = 2 * int(proj.valid.sum()) - informed - 6 * N
-    factor = float((w.to(acc) * (residual.to(acc) ** 2).sum(-1)).sum()) / redundancy if redundancy > 0 else 1.0
+    redundancy = 2 * int((proj.valid & (edges.weights > 0)).sum()) - informed - 6 * N
+    factor = float((w.to(acc) * (residual.to(acc) ** 2).sum(1)).sum()) / redundancy if redundancy > 0 else 1.0
     fi, fj = free[edges.ii], free[edges.jj]
     C4 = torch.zeros(N, N, 6, 6, dtype=acc, device=device)
     g_pose = torch.zeros(N, 6, dtype=acc, device=device)
@@ -281,20 +247,19 @@ def linearize(
         C4.index_put_((a[keep], b[keep]), sign * H_edge[keep], accumulate=True)
     for a, sign in ((fi, 1.0), (fj, -1.0)):
         keep = a >= 0
-        g_pose.index_add_(0, a[keep], sign * g_edge[keep])
+        g_pose.index_add_(0, a[keep], sign * g_edge[keep, :, 0])
 
-    # E blocks: depth of i with pose i (+E_obs) and with pose j (-E_obs), merged per (depth, pose).
+    # E blocks: depth of i with pose i (+E_edge) and with pose j (-E_edge), merged per (depth, pose).
     depth_kf, pose_kf = edges.ii.repeat(2), torch.cat([fi, fj])
     keep = pose_kf >= 0
     keys, inverse = torch.unique(depth_kf[keep] * max(N, 1) + pose_kf[keep], return_inverse=True)
     block_of = torch.full((2 * num_edges,), -1, dtype=torch.int64, device=device)
     block_of[keep] = inverse
-    blocks = torch.zeros(keys.numel() * n, 6, dtype=dtype, device=device)
+    blocks = torch.zeros(keys.numel(), n, 6, dtype=dtype, device=device)
     for half, sign in ((block_of[:num_edges], 1.0), (block_of[num_edges:], -1.0)):
-        b = half[obs.edge]
-        use = b >= 0
-        blocks.index_add_(0, b[use] * n + obs.pixel[use], sign * E_obs[use])
-    blocks = blocks.view(keys.numel(), n, 6).to(acc)
+        use = half >= 0
+        blocks.index_add_(0, half[use], sign * E_edge[use])
+    blocks = blocks.to(acc)
 
     C = C4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     g_pose = g_pose.flatten()
@@ -324,9 +289,7 @@ def total_cost(
     poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics, gauge: Gauge, options: BAOptions
 ) -> float:
     """The robust cost :func:`linearize` minimises, without the Jacobians."""
-    obs = Observations.of(edges)
-    proj = project_observations(poses, inv_depth, rays, edges, obs, intr)
-    _, cost = _robust_weights(obs.target.to(inv_depth.dtype) - proj.uv, obs, proj.valid, options.huber_px)
+    _, _, cost = _residuals(edges, project_edges(poses, inv_depth, rays, edges, intr), options.huber_px)
     value = float(cost.sum())
     if gauge.scale_pair is not None:
         r_s, _ = _scale_residual(poses, *gauge.scale_pair, gauge.scale_distance)

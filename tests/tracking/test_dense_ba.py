@@ -56,6 +56,16 @@ def test_gradient_is_minus_cost_derivative():
         assert derivative == pytest.approx(-float(system.g_pose[k]), rel=1e-5, abs=1e-8)
 
 
+def twisted(poses: torch.Tensor, index: int, r: int, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``poses`` with pose ``index`` moved by ``+eps`` and by ``-eps`` along left twist component ``r``."""
+    step = torch.zeros(6, dtype=torch.float64)
+    step[r] = eps
+    plus, minus = poses.clone(), poses.clone()
+    plus[index] = se3_exp(step) @ poses[index]
+    minus[index] = se3_exp(-step) @ poses[index]
+    return plus, minus
+
+
 def test_depth_jacobian_blocks_match_finite_differences_of_the_cost():
     """g_depth is minus the cost's derivative in each inverse depth; at zero residual (exact flow)
     the Gauss-Newton P and E are the cost's exact second derivatives: d2/drho2 and d2/(drho dxi)."""
@@ -88,14 +98,28 @@ def test_depth_jacobian_blocks_match_finite_differences_of_the_cost():
             match = (exact.block_depth == a) & (exact.block_pose == q)
             block = exact.blocks[match][0, k] if match.any() else torch.zeros(6, dtype=torch.float64)
             for r in range(6):
-                step = torch.zeros(6, dtype=torch.float64)
-                step[r] = eps
-                plus, minus = poses.clone(), poses.clone()
-                plus[pose_index] = se3_exp(step) @ poses[pose_index]
-                minus[pose_index] = se3_exp(-step) @ poses[pose_index]
+                plus, minus = twisted(poses, pose_index, r, eps)
                 g_plus = linearize(plus, inv_depth, rays, edges, intr, gauge, options)[0].g_depth[a, k]
                 g_minus = linearize(minus, inv_depth, rays, edges, intr, gauge, options)[0].g_depth[a, k]
                 assert float(-(g_plus - g_minus) / (2 * eps)) == pytest.approx(float(block[r]), rel=1e-3, abs=1e-6)
+
+
+def test_pose_block_is_the_cost_hessian_at_zero_residual():
+    """At zero residual (exact flow) the Gauss-Newton C is the cost's exact second derivative in the
+    free poses' twists: column ``6 q + r`` is minus the derivative of ``g_pose`` along twist ``r`` of
+    free pose ``q`` (central differences), off-diagonal pose pairs included."""
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=3, noise_px=0.0, seed=6)
+    gauge = Gauge(torch.tensor([True, False, False]), None, 0.0)
+    options = BAOptions(huber_px=1e6, depth_prior=0.0)
+    system, _ = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+    eps = 1e-6
+    for q, pose_index in enumerate((1, 2)):
+        for r in range(6):
+            plus, minus = twisted(poses, pose_index, r, eps)
+            g_plus = linearize(plus, inv_depth, rays, edges, intr, gauge, options)[0].g_pose
+            g_minus = linearize(minus, inv_depth, rays, edges, intr, gauge, options)[0].g_pose
+            column = -(g_plus - g_minus) / (2 * eps)
+            assert torch.allclose(column, system.C[:, 6 * q + r], rtol=1e-4, atol=1e-6 * float(system.C.abs().max()))
 
 
 @pytest.mark.parametrize("noise_px", [0.3, 1.0])
