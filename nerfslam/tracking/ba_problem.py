@@ -223,10 +223,9 @@ def linearize(
 
     B = torch.zeros(num_edges, 6, 6, dtype=acc, device=device)
     B[:, :3, :3] = B[:, 3:, 3:] = Rj.to(acc)
-    sqrt_w = w.sqrt()[:, None, :]
-    weighted = torch.cat([J_u * sqrt_w, J_v * sqrt_w], dim=2)  # (E, 6, 2n)
-    H_edge = B @ (weighted @ weighted.transpose(1, 2)).to(acc) @ B.transpose(1, 2)  # (E, 6, 6)
-    g_edge = B @ (J_u @ (w * r_u)[:, :, None] + J_v @ (w * r_v)[:, :, None]).to(acc)  # (E, 6, 1)
+    wJ_u, wJ_v = J_u * w[:, None, :], J_v * w[:, None, :]
+    H_edge = B @ (wJ_u @ J_u.transpose(1, 2) + wJ_v @ J_v.transpose(1, 2)).to(acc) @ B.transpose(1, 2)  # (E, 6, 6)
+    g_edge = B @ (wJ_u @ r_u[:, :, None] + wJ_v @ r_v[:, :, None]).to(acc)  # (E, 6, 1)
     wJd_u, wJd_v = w * Jd_u, w * Jd_v
     E_edge = (B.to(dtype) @ (J_u * wJd_u[:, None, :] + J_v * wJd_v[:, None, :])).transpose(1, 2)  # (E, n, 6)
 
