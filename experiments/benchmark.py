@@ -294,6 +294,11 @@ def bench_mapper(args: argparse.Namespace) -> dict:
     return result
 
 
+TRACKING_FPS_MIN = 10
+"""The tracker's target (#18, #19): 10 frames/s at 320x240 on one core (``--threads 1``), the rate it
+must hold beside a mapper on the other core."""
+
+
 def bench_tracking(args: argparse.Namespace) -> dict:
     """Dense BA tracker frames/s with ``conf/slam.yaml``'s dataset (the default synthetic scene at
     320x240, ``--tracking-frames`` frames), tracker and covariances: flow, BA, covariances and packets
@@ -321,7 +326,8 @@ def bench_tracking(args: argparse.Namespace) -> dict:
     return {"scene": sequence.name, "resolution": [sequence.intrinsics.width, sequence.intrinsics.height],
             "frames": frames, "keyframes": len(frame_ids), "packets": packets, "seconds": round(seconds, 2),
             "frames_per_s": round(fps, 2), "ate_rmse_cm": round(ate * 100, 2),
-            "target": {"frames_per_s_min": 5, "met": fps >= 5}}
+            "threads": torch.get_num_threads(),
+            "target": {"frames_per_s_min": TRACKING_FPS_MIN, "threads": 1, "met": fps >= TRACKING_FPS_MIN}}
 
 
 def bench_evaluation(args: argparse.Namespace) -> dict:
