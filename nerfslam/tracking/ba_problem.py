@@ -84,6 +84,8 @@ class Projection:
     """``(E, 3)`` ``R_j^T (t_i - t_j)``, the derivative of ``q`` in ``rho``."""
     rho: torch.Tensor
     """``(E, n)`` inverse depth of the source pixel."""
+    inv_z: torch.Tensor
+    """``(E, n)`` ``1 / q_z`` where ``valid``, 1 elsewhere."""
     uv: torch.Tensor
     """``(E, 2, n)`` projected pixel coordinates (meaningless where not ``valid``)."""
     valid: torch.Tensor
@@ -103,7 +105,7 @@ def project_edges(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tens
     valid = z > 1e-2 * rho
     inv_z = 1.0 / torch.where(valid, z, torch.ones_like(z))
     uv = torch.stack([intr.fx * x * inv_z + intr.cx, intr.fy * y * inv_z + intr.cy], dim=1)
-    return Projection(q, baseline, rho, uv, valid)
+    return Projection(q, baseline, rho, inv_z, uv, valid)
 
 
 def project(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics) -> torch.Tensor:
@@ -207,9 +209,8 @@ def linearize(
     # row's Jacobian in the world twist of pose i is B (P x e, rho e) with B = diag(R_j, R_j), and in
     # the inverse depth e . dq/drho.
     Rj = poses[edges.jj, :3, :3].to(dtype)
-    x, y, z = proj.q.unbind(1)
-    rho = proj.rho
-    inv_z = 1.0 / torch.where(proj.valid, z, torch.ones_like(z))
+    x, y, _ = proj.q.unbind(1)
+    rho, inv_z = proj.rho, proj.inv_z
     xz, yz = x * inv_z, y * inv_z
     a_u, a_v = intr.fx * inv_z, intr.fy * inv_z
     Px, Py, Pz = (proj.q + rho[:, None, :] * (Rj.transpose(1, 2) @ poses[edges.jj, :3, 3:].to(dtype))).unbind(1)
