@@ -162,7 +162,7 @@ class Trainer:
 
     def _evaluate(self, state: RunState, mapper: Mapper, evaluator: Evaluator, final: bool) -> dict:
         try:
-            metrics = evaluator.evaluate(mapper, final=final)
+            metrics = evaluator.evaluate(mapper, final=final, map_state=(state.step, state.packets))
             state.last_metrics = metrics
         except Exception as error:  # recorded, not fatal: see the module docstring
             which = "final" if final else "scheduled"

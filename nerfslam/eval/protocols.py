@@ -19,7 +19,7 @@ sequence; the mapper sees nothing of it.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Hashable
 
 import cv2
 import numpy as np
@@ -29,7 +29,7 @@ from nerfslam.config.schema import EvalConfig
 from nerfslam.eval.metrics import ate_rmse, depth_errors, psnr, ssim, trajectory_length
 from nerfslam.geometry.align import Sim3, align_poses
 from nerfslam.geometry.camera import Intrinsics
-from nerfslam.interfaces import Mapper
+from nerfslam.interfaces import Mapper, Render
 
 if TYPE_CHECKING:
     from nerfslam.data.sequence import Sequence
@@ -63,6 +63,9 @@ class Evaluator:
         width, height = config.width or native.width, config.height or native.height
         self.intrinsics: Intrinsics = native if (width, height) == (native.width, native.height) else native.scaled(width, height)
         self._views: dict[tuple[bool, int], tuple[torch.Tensor, torch.Tensor]] = {}  # (novel?, index)
+        # The last call's renders, (protocol, index) -> (c2w, render), and the map state they show.
+        self._renders: dict[tuple[str, int], tuple[torch.Tensor, Render]] = {}
+        self._renders_state: Hashable | None = None
         self.novel = sequence.ground_truth.novel_views if "novel_views" in config.protocols else None
         if "novel_views" in config.protocols and self.novel is None:
             log.info("eval: %s has no novel views; the novel_views protocol is left out", sequence.name)
@@ -130,13 +133,18 @@ class Evaluator:
         render = mapper.render(self.ground_truth_pose_in_map(index, sim3.inverse()), self.intrinsics)
         return render.rgb.clamp(0, 1).cpu().numpy(), (render.depth * sim3.scale).cpu().numpy()
 
-    def evaluate(self, mapper: Mapper, final: bool = True) -> dict:
+    def evaluate(self, mapper: Mapper, final: bool = True, map_state: Hashable | None = None) -> dict:
         """Metrics of ``mapper`` per protocol, plus ATE of its keyframes.
 
         Returns ``{"train_views": {...}, "held_out": {...}, "novel_views": {...}, "ate_rmse_cm": f,
         "trajectory_length_m": f, "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
         depth_coverage, frames`` and ``per_frame`` lists (see :func:`~nerfslam.eval.metrics.depth_errors`).
         ``final=False`` renders ``schedule_views`` views per protocol only.
+
+        ``map_state`` is the caller's token for the map's state (the trainer's step and packet count):
+        when it equals the previous call's, a view that call rendered from the same pose is not
+        rendered again (a run's last scheduled evaluation and its final one share their views);
+        ``None`` renders everything and keeps nothing.
         """
         frame_ids, poses = mapper.keyframe_poses()
         if len(frame_ids) == 0:
@@ -159,20 +167,30 @@ class Evaluator:
         if self.novel is not None:
             views["novel_views"] = [(v, self.ground_truth_pose_in_map(v, to_map, novel=True))
                                     for v in spread(list(range(len(self.novel))), count)]
+        previous = self._renders if map_state is not None and map_state == self._renders_state else {}
+        renders: dict[tuple[str, int], tuple[torch.Tensor, Render]] = {}
         for protocol, pairs in views.items():
             if pairs:
-                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale)
+                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale, previous, renders)
             elif final:
                 log.warning("eval: no %s view to render (every candidate is a keyframe?); the protocol is "
                             "missing from this run's results", protocol)
+        self._renders, self._renders_state = (renders, map_state) if map_state is not None else ({}, None)
         return result
 
-    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
+    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float,
+               previous: dict[tuple[str, int], tuple[torch.Tensor, Render]],
+               renders: dict[tuple[str, int], tuple[torch.Tensor, Render]]) -> dict:
+        """Scores of ``protocol``'s views ``pairs`` (index, map-frame c2w); reuses a render of
+        ``previous`` from the same pose and records each render in ``renders``."""
         per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_l1_covered_cm": [],
                                              "depth_coverage": []}
         for index, c2w in pairs:
             rgb, depth = self._ground_truth_view(protocol, index)
-            render = mapper.render(c2w.float(), self.intrinsics)
+            c2w = c2w.float()
+            kept = previous.get((protocol, index))
+            render = kept[1] if kept is not None and torch.equal(kept[0], c2w) else mapper.render(c2w, self.intrinsics)
+            renders[(protocol, index)] = (c2w, render)
             pred_rgb = render.rgb.to(self.device).float().clamp(0, 1)
             per_frame["psnr"].append(psnr(pred_rgb, rgb))
             per_frame["ssim"].append(ssim(pred_rgb, rgb))

@@ -66,6 +66,18 @@ def test_run_folder_contents_and_hooks(experiment, tmp_path):
     assert all(float(a["Dt"]) <= float(b["Dt"]) for a, b in zip(rows, rows[1:]))
 
 
+def test_the_final_evaluation_does_not_render_again_what_the_last_scheduled_one_did(experiment, tmp_path, monkeypatch):
+    """The toy run evaluates at steps 5, 10, 15 and 20 (up to 4 train and 4 held-out views; 2
+    keyframes by step 5) and then finally at step 20 (all 4 train and 8 held-out views): the map has
+    not changed since the last scheduled evaluation, so the final one renders only the 4 views that
+    one did not (it rendered 12 more before)."""
+    calls = []
+    render = toy_components.ToyMapper.render
+    monkeypatch.setattr(toy_components.ToyMapper, "render", lambda self, *args: calls.append(self.steps) or render(self, *args))
+    run(load_experiment(experiment).runs[1], tmp_path / "out")
+    assert [calls.count(step) for step in (5, 10, 15, 20)] == [6, 8, 8, 8 + 4]
+
+
 def test_same_config_same_metrics(experiment, tmp_path):
     spec = load_experiment(experiment).runs[0]
     a = json.loads((run(spec, tmp_path / "a") / "results.json").read_text())

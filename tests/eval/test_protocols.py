@@ -106,3 +106,40 @@ def test_a_mirrored_map_is_still_scored_and_says_why_it_was_not_aligned():
     result = Evaluator(WallSequence(world), EvalConfig(protocols=["train_views", "held_out"])).evaluate(mapper)
     assert "mirrored" in result["alignment_error"] and "camera centres' Sim(3)" in result["alignment_error"]
     assert math.isfinite(result["held_out"]["psnr"]) and result["ate_rmse_cm"] > 0
+
+
+class CountingMap(MapOfWall):
+    """MapOfWall that counts its renders."""
+
+    renders = 0
+
+    def render(self, c2w_map: torch.Tensor, intrinsics: Intrinsics) -> Render:
+        self.renders += 1
+        return super().render(c2w_map, intrinsics)
+
+
+def test_views_of_an_unchanged_map_are_rendered_once():
+    """The scheduled evaluation at a run's last step and the final one (same map state) share their
+    views: the final one renders only the views the scheduled one did not, and scores as if it had
+    rendered all; another state renders everything again, a moved pose its views, no state everything."""
+    world = world_poses(20, seed=0)
+    sequence = WallSequence(world, WallSequence(world_poses(6, seed=1)))
+    config = EvalConfig(protocols=["train_views", "held_out", "novel_views"], held_out_stride=1, max_views=4, schedule_views=2)
+    mapper = CountingMap([0, 3, 6, 9, 12, 15, 18], world)
+
+    def renders_of(evaluator, **kwargs):
+        before = mapper.renders
+        metrics = evaluator.evaluate(mapper, **kwargs)
+        return mapper.renders - before, metrics
+
+    count, alone = renders_of(Evaluator(sequence, config))
+    assert count == 12  # 4 views per protocol
+    evaluator = Evaluator(sequence, config)
+    assert renders_of(evaluator, final=False, map_state=(7, 1))[0] == 6
+    count, final = renders_of(evaluator, final=True, map_state=(7, 1))
+    assert count == 6 and final == alone  # the first and last view of each protocol were rendered already
+    assert renders_of(evaluator, final=True, map_state=(8, 1))[0] == 12
+    mapper.poses = mapper.poses.clone()
+    mapper.poses[0, 0, 3] += 0.1  # keyframe 0 moved, and the alignment with it: every aligned view's pose
+    assert renders_of(evaluator, final=True, map_state=(8, 1))[0] == 1 + 4 + 4  # its train view, held-out, novel
+    assert renders_of(evaluator, final=True)[0] == 12 and renders_of(evaluator, final=True)[0] == 12
