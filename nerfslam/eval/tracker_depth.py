@@ -20,7 +20,6 @@ weighted depth loss gives them (above the plain mean error, the weights favour t
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import spearmanr
 
 from nerfslam.interfaces import KeyframePacket, valid_depth
 
@@ -137,6 +136,8 @@ def tracker_depth_metrics(depths: dict[int, tuple[np.ndarray, np.ndarray]], grou
     if not len(error):
         return {}
     step = max(1, len(error) // MAX_PIXELS)
+    from scipy.stats import spearmanr  # here, not at the top: scipy.stats adds 0.75 s to every run's start-up
+
     # A constant sigma (e.g. covariance 'none') ranks nothing: no correlation to report.
     rho = float(spearmanr(sigma[::step], error[::step]).statistic) if np.ptp(sigma) > 0 else None
     below = sigma <= np.median(sigma)
