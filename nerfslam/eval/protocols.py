@@ -63,7 +63,7 @@ class Evaluator:
         width, height = config.width or native.width, config.height or native.height
         self.intrinsics: Intrinsics = native if (width, height) == (native.width, native.height) else native.scaled(width, height)
         self._views: dict[tuple[bool, int], tuple[torch.Tensor, torch.Tensor]] = {}  # (novel?, index)
-        # The last call's renders, (protocol, index) -> (c2w, render), and the map state they show.
+        # Renders of the map state ``_renders_state``, (protocol, index) -> (c2w, render).
         self._renders: dict[tuple[str, int], tuple[torch.Tensor, Render]] = {}
         self._renders_state: Hashable | None = None
         self.novel = sequence.ground_truth.novel_views if "novel_views" in config.protocols else None
@@ -144,7 +144,7 @@ class Evaluator:
         ``map_state`` is the caller's token for the map's state (the trainer's step and packet count):
         when it equals the previous call's, a view that call rendered from the same pose is not
         rendered again (a run's last scheduled evaluation and its final one share their views);
-        ``None`` renders everything and keeps nothing.
+        ``None`` reuses nothing.
         """
         frame_ids, poses = mapper.keyframe_poses()
         if len(frame_ids) == 0:
@@ -167,30 +167,28 @@ class Evaluator:
         if self.novel is not None:
             views["novel_views"] = [(v, self.ground_truth_pose_in_map(v, to_map, novel=True))
                                     for v in spread(list(range(len(self.novel))), count)]
-        previous = self._renders if map_state is not None and map_state == self._renders_state else {}
-        renders: dict[tuple[str, int], tuple[torch.Tensor, Render]] = {}
+        if map_state is None or map_state != self._renders_state:
+            self._renders.clear()
+        self._renders_state = map_state
         for protocol, pairs in views.items():
             if pairs:
-                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale, previous, renders)
+                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale)
             elif final:
                 log.warning("eval: no %s view to render (every candidate is a keyframe?); the protocol is "
                             "missing from this run's results", protocol)
-        self._renders, self._renders_state = (renders, map_state) if map_state is not None else ({}, None)
         return result
 
-    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float,
-               previous: dict[tuple[str, int], tuple[torch.Tensor, Render]],
-               renders: dict[tuple[str, int], tuple[torch.Tensor, Render]]) -> dict:
-        """Scores of ``protocol``'s views ``pairs`` (index, map-frame c2w); reuses a render of
-        ``previous`` from the same pose and records each render in ``renders``."""
+    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
+        """Scores of ``protocol``'s views ``pairs`` (index, map-frame c2w), reusing a kept render of
+        the same view from the same pose."""
         per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_l1_covered_cm": [],
                                              "depth_coverage": []}
         for index, c2w in pairs:
             rgb, depth = self._ground_truth_view(protocol, index)
             c2w = c2w.float()
-            kept = previous.get((protocol, index))
+            kept = self._renders.get((protocol, index))
             render = kept[1] if kept is not None and torch.equal(kept[0], c2w) else mapper.render(c2w, self.intrinsics)
-            renders[(protocol, index)] = (c2w, render)
+            self._renders[(protocol, index)] = (c2w, render)
             pred_rgb = render.rgb.to(self.device).float().clamp(0, 1)
             per_frame["psnr"].append(psnr(pred_rgb, rgb))
             per_frame["ssim"].append(ssim(pred_rgb, rgb))
