@@ -5,8 +5,8 @@ the matrix products on the 2-core CPU (torch 2.13; one thread, 4096 rays x 48 sa
 out-of-place ReLU, 4x slower than in place, and 17 ms in its backward, against ~100 ms of products),
 plus dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
 parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
-modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, activations
-rectified in place and kept for the backward.  On CPU each layer is oneDNN's linear with the bias and
+modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, rows in
+cache-sized chunks through all layers, hidden activations recomputed by the backward.  On CPU each layer is oneDNN's linear with the bias and
 ReLU fused into the product (the op torch.compile emits; :func:`linear`): ``addmm`` first copies
 the broadcast bias into its output, and ReLU then passes over it again (7.8 against 10.7 ms for a
 (196608, 64) x (64, 64) bf16 layer, one thread).
@@ -50,53 +50,95 @@ def _onednn_serves(x: torch.Tensor) -> bool:
     return x.device.type == "cpu" and _onednn_serves_cpu(x.dtype)
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool) -> torch.Tensor:
-    """``x (N, in) @ weight.T + bias``, rectified when ``relu``; ``weight (out, in)``, ``bias (out,)``,
-    all of one dtype.  Returns ``(N, out)``."""
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, relu: bool) -> torch.Tensor:
+    """``x (N, in) @ weight.T + bias``, rectified when ``relu``; ``weight (out, in)``, ``bias (out,)``
+    or None, all of one dtype.  Returns ``(N, out)``."""
     if _onednn_serves(x):
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
-    out = torch.addmm(bias, x, weight.t())
+    out = x @ weight.t() if bias is None else torch.addmm(bias, x, weight.t())
     return out.relu_() if relu else out
+
+
+CPU_CHUNK_ROWS = 8192
+"""Rows that pass through all layers together on CPU, forward and backward.  A chunk's activations
+(8192 x 64 float32: 2 MiB) stay in cache from one layer to the next, where a whole batch's go to
+memory and back at every layer: the forward of a (196608, 64) x (64, 64) layer took 43 ms in one
+call and 21-22 ms in chunks of 4096-16384 rows (one thread, AVX2 EPYC), the two products of its
+backward 90 against 50-56 ms.  On other devices the batch is one chunk."""
+
+
+def _chunks(rows: int, device: torch.device) -> list[slice]:
+    """Row slices of a batch of ``rows`` (see :data:`CPU_CHUNK_ROWS`)."""
+    step = CPU_CHUNK_ROWS if device.type == "cpu" else max(rows, 1)
+    return [slice(start, start + step) for start in range(0, rows, step)]
+
+
+def _hidden(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor]) -> list[torch.Tensor]:
+    """``x`` followed by the rectified output of every hidden layer: the inputs of all layers."""
+    inputs = [x]
+    for w, b in zip(weights[:-1], biases[:-1]):
+        inputs.append(linear(inputs[-1], w, b, relu=True))
+    return inputs
+
+
+def _weight_gradient(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    """``grad (C, out)^T @ inputs (C, in)``, ``(out, in)``: a layer's weight gradient, computed as the
+    product whose result has no more rows than columns (the transpose's when ``out > in``).  MKL's
+    products of a tall ``(C, k)`` pair are slow with few output columns: 32 against 16 ms per
+    196608 rows for the (64, 31) gradient of the colour MLP's first layer, one thread."""
+    return grad.t() @ inputs if grad.shape[1] <= inputs.shape[1] else (inputs.t() @ grad).t()
 
 
 class _ReluMLPFunction(torch.autograd.Function):
     """``x (N, in)`` through ``Linear``s with ReLU between them, every product in ``dtype``;
     ``params`` are ``(W_0, b_0, W_1, b_1, ...)`` with ``W_i (out_i, in_i)``.  Returns ``(N, out)`` in
-    ``dtype``; gradients come back in the dtypes of ``x`` and the parameters."""
+    ``dtype``; gradients come back in the dtypes of ``x`` and the parameters.
+
+    Rows go through in chunks (:data:`CPU_CHUNK_ROWS`), and the backward recomputes a chunk's hidden
+    activations rather than keeping the whole batch's: a forward of the chunk costs less than
+    reading them back from memory, and the batch's activations (N x 64 per hidden layer) are never
+    held."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, dtype: torch.dtype, *params: torch.Tensor) -> torch.Tensor:
         weights = [w.to(dtype) for w in params[0::2]]
         biases = [b.to(dtype) for b in params[1::2]]
-        inputs = [x.to(dtype)]
-        for i, (w, b) in enumerate(zip(weights, biases)):
-            out = linear(inputs[-1], w, b, relu=i < len(weights) - 1)
-            if i < len(weights) - 1:
-                inputs.append(out)
-        ctx.save_for_backward(*inputs, *weights)
         ctx.x_dtype = x.dtype
+        x = x.to(dtype)
+        out = x.new_empty(x.shape[0], weights[-1].shape[0])
+        for rows in _chunks(x.shape[0], x.device):
+            out[rows] = linear(_hidden(x[rows], weights, biases)[-1], weights[-1], biases[-1], relu=False)
+        ctx.save_for_backward(x, *weights, *biases)
         ctx.param_dtypes = [p.dtype for p in params]
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor):
-        saved = ctx.saved_tensors
+        x, *saved = ctx.saved_tensors
         layers = len(saved) // 2
-        inputs, weights = saved[:layers], saved[layers:]
-        grad = grad.to(weights[0].dtype)
-        ones = grad.new_ones(1, grad.shape[0])
-        param_grads: list[torch.Tensor | None] = [None] * (2 * layers)
-        for i in reversed(range(layers)):
-            param_grads[2 * i] = (grad.t() @ inputs[i]).to(ctx.param_dtypes[2 * i])
-            # A product with ones: bfloat16 sum(0) converts the whole gradient to float32 first (2x slower).
-            param_grads[2 * i + 1] = (ones @ grad)[0].to(ctx.param_dtypes[2 * i + 1])
-            if i > 0 or ctx.needs_input_grad[0]:
-                grad = grad @ weights[i]
-                if i > 0:  # through the ReLU that made inputs[i]; in place: 2.4 against 3-15 ms out of place
-                    grad = torch.ops.aten.threshold_backward.grad_input(grad, inputs[i], 0, grad_input=grad)
-        grad_x = grad.to(ctx.x_dtype) if ctx.needs_input_grad[0] else None
-        return (grad_x, None, *param_grads)
+        weights, biases = saved[:layers], saved[layers:]
+        # The input gradient's product is a linear layer with the transposed weight (oneDNN's fused
+        # linear beats a matmul of the weight: 21 against 27 ms per 196608 x 64 x 64, one thread).
+        transposed = [w.t().contiguous() for w in weights]
+        grad = grad.to(x.dtype)
+        weight_grads = [torch.zeros(w.shape, dtype=dtype) for w, dtype in zip(weights, ctx.param_dtypes[0::2])]
+        bias_grads = [torch.zeros(b.shape, dtype=dtype) for b, dtype in zip(biases, ctx.param_dtypes[1::2])]
+        grad_x = torch.empty_like(x) if ctx.needs_input_grad[0] else None
+        for rows in _chunks(x.shape[0], x.device):
+            inputs = _hidden(x[rows], weights, biases)
+            g = grad[rows]
+            for i in reversed(range(layers)):
+                weight_grads[i].add_(_weight_gradient(g, inputs[i]))
+                bias_grads[i].add_(g.sum(0, dtype=bias_grads[i].dtype))
+                if i > 0 or grad_x is not None:
+                    g = linear(g, transposed[i], None, relu=False)
+                    if i > 0:  # through the ReLU that made inputs[i], in place
+                        g = torch.ops.aten.threshold_backward.grad_input(g, inputs[i], 0, grad_input=g)
+            if grad_x is not None:
+                grad_x[rows] = g
+        param_grads = [g for pair in zip(weight_grads, bias_grads) for g in pair]
+        return (None if grad_x is None else grad_x.to(ctx.x_dtype), None, *param_grads)
 
 
 class ReluMLP(nn.Sequential):

@@ -22,8 +22,11 @@ def _grads(mlp: ReluMLP, x: torch.Tensor, forward) -> list[torch.Tensor]:
     return grads
 
 
+@pytest.mark.parametrize("chunk_rows", [mlp_module.CPU_CHUNK_ROWS, 16])
 @pytest.mark.parametrize("layers", [0, 1, 2])
-def test_float32_values_and_gradients_equal_torch_layers(layers):
+def test_float32_values_and_gradients_equal_torch_layers(layers, chunk_rows, monkeypatch):
+    """Also with 50 rows in chunks of 16: gradients summed over chunks, a short last one."""
+    monkeypatch.setattr(mlp_module, "CPU_CHUNK_ROWS", chunk_rows)
     torch.manual_seed(0)
     mlp = ReluMLP(7, 16, layers, 5)
     x = torch.randn(50, 7)
@@ -34,7 +37,9 @@ def test_float32_values_and_gradients_equal_torch_layers(layers):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # float32 sums in another order
 
 
-def test_gradcheck_in_float64():
+@pytest.mark.parametrize("chunk_rows", [mlp_module.CPU_CHUNK_ROWS, 4])
+def test_gradcheck_in_float64(chunk_rows, monkeypatch):
+    monkeypatch.setattr(mlp_module, "CPU_CHUNK_ROWS", chunk_rows)
     torch.manual_seed(1)
     mlp = ReluMLP(4, 6, 2, 3, dtype=torch.float64).double()
     x = torch.randn(9, 4, dtype=torch.float64, requires_grad=True)
