@@ -60,11 +60,14 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rel
 
 
 CPU_CHUNK_ROWS = 8192
-"""Rows that pass through all layers together on CPU, forward and backward.  A chunk's activations
-(8192 x 64 float32: 2 MiB) stay in cache from one layer to the next, where a whole batch's go to
-memory and back at every layer: the forward of a (196608, 64) x (64, 64) layer took 43 ms in one
-call and 21-22 ms in chunks of 4096-16384 rows (one thread, AVX2 EPYC), the two products of its
-backward 90 against 50-56 ms.  On other devices the batch is one chunk."""
+"""Rows that pass through all layers together on CPU, forward and backward, so that a training step
+never holds a batch's hidden activations (N x 64 floats per hidden layer; the backward recomputes a
+chunk's): a mapping run's peak RSS fell from 1914 to 1436 MB (ablation_depth raw depth, 320x240, two
+threads, AVX2 EPYC).  A chunk's activations (2 MiB in float32) also stay in cache from one layer to
+the next: alone, a (196608, 64) x (64, 64) layer's forward took 43 ms in one call and 21-22 ms in
+chunks of 4096-16384 rows (one thread).  In a whole mapper step that left 666 against 693 ms on one
+thread and no difference on two (4096 rays x 48 samples, medians of 8-12 interleaved steps): the
+recomputed forward costs about what the cache saves.  On other devices the batch is one chunk."""
 
 
 def _chunks(rows: int, device: torch.device) -> list[slice]:
@@ -95,9 +98,8 @@ class _ReluMLPFunction(torch.autograd.Function):
     ``dtype``; gradients come back in the dtypes of ``x`` and the parameters.
 
     Rows go through in chunks (:data:`CPU_CHUNK_ROWS`), and the backward recomputes a chunk's hidden
-    activations rather than keeping the whole batch's: a forward of the chunk costs less than
-    reading them back from memory, and the batch's activations (N x 64 per hidden layer) are never
-    held."""
+    activations rather than keeping the whole batch's (which, kept, also made the backward slower:
+    316 against 256 ms for the colour MLP's forward and backward of 196608 rows, one thread)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, dtype: torch.dtype, *params: torch.Tensor) -> torch.Tensor:
