@@ -6,6 +6,7 @@ ba_downsample: 4        # BA grid = image / 4 (80x60 at 320x240)
 window: 8               # keyframes in the optimised window
 fixed_keyframes: 4      # poses of the window's oldest 4 held fixed in its BA (they carry the scale on)
 neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors
+seeded_neighbors: 0     # ... and to this many before those, DIS seeded by the poses' and depths' prediction
 keyframe_flow_px: 2.5   # new keyframe when the mean flow from the last one exceeds this (BA pixels)
 iterations: 4           # most LM iterations per new keyframe
 motion_iterations: 3    # most motion-only LM iterations initialising a new keyframe's pose

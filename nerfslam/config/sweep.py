@@ -89,10 +89,16 @@ def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 _NOT_HASHED = {"trainer.progress"}
 """Keys that change how a run is shown, not what it computes."""
 
+_HASHED_UNLESS = {"tracker.seeded_neighbors": 0}
+"""Keys added after runs were finished with hashes that lack them, and the value that computes what
+those runs computed: a key at that value is left out of the hash, so that the finished runs still
+match and are skipped, and any other value makes a new run."""
+
 
 def config_hash(config: RunConfig) -> str:
     """Short stable hash of everything that determines a run's result."""
-    items = {k: v for k, v in flatten(config_dict(config)).items() if k not in _NOT_HASHED}
+    items = {k: v for k, v in flatten(config_dict(config)).items()
+             if k not in _NOT_HASHED and not (k in _HASHED_UNLESS and v == _HASHED_UNLESS[k])}
     return hashlib.sha256(json.dumps(items, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -91,8 +91,10 @@ class FlowEstimator(Protocol):
     def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
         """Flow ``(H, W, 2)`` from ``a`` to ``b`` on the BA grid, no confidence (keyframe test)."""
 
-    def pair(self, a: FlowImage, b: FlowImage) -> FlowPair:
-        """Flow both ways with confidences on the BA grid."""
+    def pair(self, a: FlowImage, b: FlowImage, initial_ab: np.ndarray | None = None,
+             initial_ba: np.ndarray | None = None) -> FlowPair:
+        """Flow both ways with confidences on the BA grid, each direction refined from an initial
+        ``(H, W, 2)`` BA-grid flow where one is given (a prediction from the poses and depths)."""
 
 
 def forward_backward_error(flow_ab: np.ndarray, flow_ba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -147,8 +149,13 @@ class DISFlow:
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         return FlowImage(gray, texture_confidence(gray, self.config.texture_tau))
 
-    def _raw(self, a: FlowImage, b: FlowImage) -> np.ndarray:
-        return self._dis.calc(a.gray, b.gray, None)
+    def _raw(self, a: FlowImage, b: FlowImage, initial: np.ndarray | None = None) -> np.ndarray:
+        """DIS flow from ``a`` to ``b`` at flow resolution, refined from ``initial`` (BA grid) if given."""
+        if initial is not None:
+            h, w = a.gray.shape
+            scale = np.array([w / self.ba_size[0], h / self.ba_size[1]], dtype=np.float32)
+            initial = np.ascontiguousarray(cv2.resize(initial, (w, h), interpolation=cv2.INTER_LINEAR) * scale)
+        return self._dis.calc(a.gray, b.gray, initial)
 
     def _to_ba(self, field: np.ndarray, vector: bool) -> np.ndarray:
         """Area-average a flow-resolution ``field`` onto the BA grid (flow vectors also rescaled)."""
@@ -161,8 +168,9 @@ class DISFlow:
     def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
         return self._to_ba(self._raw(a, b), vector=True)
 
-    def pair(self, a: FlowImage, b: FlowImage) -> FlowPair:
-        flow_ab, flow_ba = self._raw(a, b), self._raw(b, a)
+    def pair(self, a: FlowImage, b: FlowImage, initial_ab: np.ndarray | None = None,
+             initial_ba: np.ndarray | None = None) -> FlowPair:
+        flow_ab, flow_ba = self._raw(a, b, initial_ab), self._raw(b, a, initial_ba)
         sigma2 = 2.0 * self.config.fb_sigma_px**2
         confidences = []
         for fwd, bwd, source in ((flow_ab, flow_ba, a), (flow_ba, flow_ab, b)):

@@ -1,12 +1,17 @@
 """Sweep expansion: variants x grid, run ids, labels, differences."""
 
+import dataclasses
+import json
 import textwrap
+from pathlib import Path
 
 import pytest
 
 import toy_components  # noqa: F401
 from nerfslam.config import ConfigError, load_experiment
 from nerfslam.config.sweep import slug
+
+REPO = Path(__file__).resolve().parents[2]
 
 EXP = """
     name: sweep_test
@@ -64,3 +69,18 @@ def test_slug_is_filesystem_safe():
     assert slug("Weighted depth (1/var)") == "weighted-depth-1-var"
     assert slug(0.5) == "0.5"
     assert "/" not in slug("../../etc")
+
+
+def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour():
+    """tracker.seeded_neighbors came after finished runs: at 0 (what they computed) a config keeps the
+    hash it had without the key; any other value is a new run.  (The committed results' hashes,
+    checked in test_reproduce.py, pin the first half against real runs.)"""
+    from nerfslam.config.sweep import config_hash
+
+    experiment = load_experiment(REPO / "conf" / "ablation_depth.yaml")
+    base = experiment.runs[0].config
+    assert base.tracker.seeded_neighbors == 0
+    seeded = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, seeded_neighbors=1))
+    assert config_hash(seeded) != config_hash(base)
+    committed = json.loads((REPO / "results" / "ablation_depth" / "runs" / experiment.runs[0].run_id / "results.json").read_text())
+    assert committed["config_hash"] == config_hash(base)

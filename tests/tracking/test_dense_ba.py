@@ -315,6 +315,19 @@ def test_flow_information_is_the_bundle_adjustment_depth_information():
     assert (info.reshape(-1)[edges.weights[0].numpy() == 0] == 0).all() and info.max() > 1.0
 
 
+def test_predicted_flow_is_the_projection_of_the_depths():
+    """The flow a seeded edge starts from is where the source's pixels land in the target at their
+    inverse depths and the current poses (the exact targets of :func:`make_problem`)."""
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=3, seed=5)
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(ba_downsample=1), intrinsics=intr)
+    tracker.poses, tracker.inv_depth = poses, inv_depth.float()
+    grid = torch.from_numpy(tracker._grid.reshape(-1, 2)).double()
+    for source, target in ((0, 2), (2, 1)):
+        edge = int(((edges.ii == source) & (edges.jj == target)).nonzero())
+        predicted = torch.from_numpy(tracker._predicted_flow(source, target).reshape(-1, 2)).double()
+        torch.testing.assert_close(predicted, edges.targets[edge] - grid, rtol=0, atol=1e-4)
+
+
 def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
     """An untextured band gives DIS flow but no confidence: its triangulated depths are no
     measurement, so the first keyframe's inverse depths there start (and stay) at the median, 1."""

@@ -33,6 +33,24 @@ def test_shift_recovered_on_ba_grid():
     assert np.allclose(flow.forward(flow.prepare(a), flow.prepare(b))[inner], pair.flow_ab[inner], atol=0.05)
 
 
+def test_a_long_shift_is_found_from_an_initial_flow_and_lost_without_it():
+    """40 px at full resolution (10 on the 1/4 BA grid) is beyond DIS's pyramid on a 160 px image;
+    seeded with a BA-grid flow 1 BA pixel off, DIS refines it to the shift, both ways."""
+    big = textured(160, 240)
+    a, b = big[20:140, 40:200], big[20:140, 0:160]  # b shows a moved 40 px to the right
+    flow = DISFlow(FlowConfig(), ba_width=40, ba_height=30)
+    fa, fb = flow.prepare(a), flow.prepare(b)
+    inner = (slice(4, -4), slice(14, -4))  # pixels of a that stay in b
+    plain = flow.pair(fa, fb)
+    assert abs(np.median(plain.flow_ab[inner][..., 0]) - 10.0) > 2.0
+    guess = np.zeros((30, 40, 2), np.float32)
+    guess[..., 0] = 9.0
+    seeded = flow.pair(fa, fb, guess, -guess)
+    assert np.median(seeded.flow_ab[inner][..., 0]) == pytest.approx(10.0, abs=0.05)
+    assert np.median(seeded.flow_ba[4:-4, 4:-14][..., 0]) == pytest.approx(-10.0, abs=0.05)
+    assert np.median(seeded.conf_ab[inner]) > 0.2 > np.median(plain.conf_ab[inner])
+
+
 def test_confidence_drops_where_forward_backward_disagree():
     """A patch moves 8 px over a static background: the background it covers in ``b`` has no
     match, so its flow does not map back and its confidence falls."""
