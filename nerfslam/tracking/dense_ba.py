@@ -403,9 +403,9 @@ class DenseBATracker:
             )
             self.poses = result.poses
         self.inv_depth[new] = self._propagate_depth(new, new - 1)
-        staying = 1 if len(self.keyframes) > self.config.window else 0  # the oldest leaves the window below
-        older = range(max(staying, new - self.config.neighbors - self.config.seeded_neighbors), max(staying, new - self.config.neighbors))
-        for old in reversed(older):
+        first_kept = 1 if len(self.keyframes) > self.config.window else 0  # the oldest leaves the window below
+        nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
+        for old in (k for k in range(nearest, nearest - self.config.seeded_neighbors, -1) if k >= first_kept):
             pair = self.flow.pair(self.keyframes[old].flow_image, keyframe.flow_image,
                                   self._predicted_flow(old, new), self._predicted_flow(new, old))
             self._store_pair(self.keyframes[old].frame_id, keyframe.frame_id, pair)

@@ -328,6 +328,21 @@ def test_predicted_flow_is_the_projection_of_the_depths():
         torch.testing.assert_close(predicted, edges.targets[edge] - grid, rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize("neighbors, seeded", [(1, 1), (1, 2), (2, 1)])
+def test_window_keyframes_are_linked_to_neighbors_and_seeded_neighbors(short_sequence, neighbors, seeded):
+    """Every window keyframe has edges, both ways, to exactly its ``neighbors + seeded_neighbors``
+    predecessors in the window (fewer at the window's start), and no others."""
+    intrinsics, frames = short_sequence
+    config = lookup("tracker", "dense_ba").config_cls(window=5, neighbors=neighbors, seeded_neighbors=seeded)
+    tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
+    for frame in frames:
+        tracker.track(frame.observation())
+    ids = [kf.frame_id for kf in tracker.keyframes]
+    assert len(ids) == 5
+    expected = {(ids[a], ids[b]) for b in range(5) for a in range(max(0, b - neighbors - seeded), b)}
+    assert set(tracker.edges) == expected | {(b, a) for a, b in expected}
+
+
 def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
     """An untextured band gives DIS flow but no confidence: its triangulated depths are no
     measurement, so the first keyframe's inverse depths there start (and stay) at the median, 1."""

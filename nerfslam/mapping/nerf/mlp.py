@@ -6,10 +6,10 @@ out-of-place ReLU, 4x slower than in place, and 17 ms in its backward, against ~
 plus dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
 parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
 modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, rows in
-cache-sized chunks through all layers, hidden activations recomputed by the backward.  On CPU each layer is oneDNN's linear with the bias and
-ReLU fused into the product (the op torch.compile emits; :func:`linear`): ``addmm`` first copies
-the broadcast bias into its output, and ReLU then passes over it again (7.8 against 10.7 ms for a
-(196608, 64) x (64, 64) bf16 layer, one thread).
+cache-sized chunks through all layers, hidden activations recomputed by the backward.  On CPU each
+layer is oneDNN's linear with the bias and ReLU fused into the product (the op torch.compile emits;
+:func:`linear`): ``addmm`` first copies the broadcast bias into its output, and ReLU then passes
+over it again (7.8 against 10.7 ms for a (196608, 64) x (64, 64) bf16 layer, one thread).
 """
 
 from __future__ import annotations
@@ -124,8 +124,8 @@ class _ReluMLPFunction(torch.autograd.Function):
         # linear beats a matmul of the weight: 21 against 27 ms per 196608 x 64 x 64, one thread).
         transposed = [w.t().contiguous() for w in weights]
         grad = grad.to(x.dtype)
-        weight_grads = [torch.zeros(w.shape, dtype=dtype) for w, dtype in zip(weights, ctx.param_dtypes[0::2])]
-        bias_grads = [torch.zeros(b.shape, dtype=dtype) for b, dtype in zip(biases, ctx.param_dtypes[1::2])]
+        weight_grads = [torch.zeros(w.shape, dtype=dtype, device=w.device) for w, dtype in zip(weights, ctx.param_dtypes[0::2])]
+        bias_grads = [torch.zeros(b.shape, dtype=dtype, device=b.device) for b, dtype in zip(biases, ctx.param_dtypes[1::2])]
         grad_x = torch.empty_like(x) if ctx.needs_input_grad[0] else None
         for rows in _chunks(x.shape[0], x.device):
             inputs = _hidden(x[rows], weights, biases)
