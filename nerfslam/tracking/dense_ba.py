@@ -71,9 +71,10 @@ class DenseBAConfig(ComponentConfig):
     by the flow the current poses and depths predict: DIS alone loses track over the long
     displacements of these longer baselines (``neighbors: 4`` with plain DIS made office, lounge and
     library worse), and refined from the prediction it does not.  ``neighbors: 1, seeded_neighbors:
-    1`` (as many edges as the default) lowered the ATE on 8 of the 10 benchmark scenes (library
-    5.81 -> 4.85 cm, attic 3.27 -> 2.29) and the mean depth error on 9 (lounge 94 -> 19 cm) at about
-    the same frames/s; ``seeded_neighbors: 2`` more so, at about 25 % fewer frames/s.  The default
+    1`` (as many edges as the default) lowered the ATE on 9 of the 10 benchmark scenes (library
+    5.81 -> 4.85 cm, attic 3.27 -> 2.29; workshop 1.60 -> 1.69 and the TUM clip 0.67 -> 0.72 got
+    worse) and the mean depth error on 9 (lounge 94 -> 19 cm; kitchen 26.8 -> 29.4 got worse) at
+    about the same frames/s; ``seeded_neighbors: 2`` more so, at about 25 % fewer frames/s.  The default
     stays 0 until the committed results are regenerated with it (every tracked run changes)."""
     keyframe_flow_px: float = 2.5
     """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this (BA pixels)."""
