@@ -42,7 +42,7 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
 from nerfslam.interfaces import Frame, KeyframePacket
-from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, project_edges
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
 
@@ -373,15 +373,12 @@ class DenseBATracker:
     def _predicted_flow(self, source: int, target: int) -> np.ndarray:
         """``(h, w, 2)`` BA-pixel flow from window keyframe ``source`` to ``target`` that their current
         poses and ``source``'s inverse depths predict (zero where the point is behind ``target``)."""
-        intr = self.ba_intrinsics
-        relative = (se3_inverse(self.poses[target]) @ self.poses[source]).float()
-        q = self.rays @ relative[:3, :3].T + self.inv_depth[source][:, None] * relative[:3, 3]  # rho * point in target
-        ahead = q[:, 2] > 1e-6
-        z = torch.where(ahead, q[:, 2], torch.ones_like(q[:, 2]))
-        uv = torch.stack([intr.fx * q[:, 0] / z + intr.cx, intr.fy * q[:, 1] / z + intr.cy], -1)
-        grid = torch.from_numpy(self._grid.reshape(-1, 2)).to(uv)
-        flow = torch.where(ahead[:, None], uv - grid, torch.zeros_like(uv))
-        return flow.reshape(intr.height, intr.width, 2).cpu().numpy().astype(np.float32)
+        index = torch.tensor([source, target], device=self.device)
+        edge = Edges(index[:1], index[1:], torch.empty(0), torch.empty(0))  # project_edges reads the indices only
+        proj = project_edges(self.poses, self.inv_depth, self.rays, edge, self.ba_intrinsics)
+        grid = torch.from_numpy(self._grid.reshape(-1, 2)).to(proj.uv)
+        flow = torch.where(proj.valid[0, :, None], proj.uv[0].T - grid, 0.0)
+        return flow.reshape(self.ba_intrinsics.height, self.ba_intrinsics.width, 2).cpu().numpy()
 
     def _add_keyframe(self, keyframe: _BAKeyframe) -> None:
         """Append a keyframe (flow edges, motion-only pose, propagated depth); drop the oldest beyond
@@ -404,18 +401,18 @@ class DenseBATracker:
             )
             self.poses = result.poses
         self.inv_depth[new] = self._propagate_depth(new, new - 1)
-        first_kept = 1 if len(self.keyframes) > self.config.window else 0  # the oldest leaves the window below
-        nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
-        for old in (k for k in range(nearest, nearest - self.config.seeded_neighbors, -1) if k >= first_kept):
-            pair = self.flow.pair(self.keyframes[old].flow_image, keyframe.flow_image,
-                                  self._predicted_flow(old, new), self._predicted_flow(new, old))
-            self._store_pair(self.keyframes[old].frame_id, keyframe.frame_id, pair)
         self._fresh = True
         if len(self.keyframes) > self.config.window:
             dropped = self.keyframes.pop(0)
             self._history[dropped.frame_id] = self.poses[0].cpu()
             self.poses, self.inv_depth = self.poses[1:], self.inv_depth[1:]
             self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
+            new -= 1
+        nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
+        for old in range(nearest, max(nearest - self.config.seeded_neighbors, -1), -1):
+            pair = self.flow.pair(self.keyframes[old].flow_image, keyframe.flow_image,
+                                  self._predicted_flow(old, new), self._predicted_flow(new, old))
+            self._store_pair(self.keyframes[old].frame_id, keyframe.frame_id, pair)
 
     # ------------------------------------------------------------------ BA and packets
     def _adjust(self, iterations: int, frame_index: int) -> KeyframePacket:

@@ -129,6 +129,16 @@ def texture_confidence(gray: np.ndarray, tau: float) -> np.ndarray:
     return energy / (energy + tau * tau)
 
 
+def _resized(field: np.ndarray, size: tuple[int, int], vector: bool, interpolation: int) -> np.ndarray:
+    """``field (h, w[, 2])`` resampled to ``size = (width, height)``, float32; a flow field's vectors
+    (``vector``) also scaled to the new pixels."""
+    h, w = field.shape[:2]
+    out = cv2.resize(field, size, interpolation=interpolation)
+    if vector:
+        out = out * np.array([size[0] / w, size[1] / h], dtype=np.float32)
+    return out.astype(np.float32)
+
+
 class DISFlow:
     """OpenCV DIS optical flow resampled to a ``ba_width x ba_height`` grid (see module docstring)."""
 
@@ -152,18 +162,12 @@ class DISFlow:
     def _raw(self, a: FlowImage, b: FlowImage, initial: np.ndarray | None = None) -> np.ndarray:
         """DIS flow from ``a`` to ``b`` at flow resolution, refined from ``initial`` (BA grid) if given."""
         if initial is not None:
-            h, w = a.gray.shape
-            scale = np.array([w / self.ba_size[0], h / self.ba_size[1]], dtype=np.float32)
-            initial = np.ascontiguousarray(cv2.resize(initial, (w, h), interpolation=cv2.INTER_LINEAR) * scale)
+            initial = _resized(initial, a.gray.shape[::-1], vector=True, interpolation=cv2.INTER_LINEAR)
         return self._dis.calc(a.gray, b.gray, initial)
 
     def _to_ba(self, field: np.ndarray, vector: bool) -> np.ndarray:
         """Area-average a flow-resolution ``field`` onto the BA grid (flow vectors also rescaled)."""
-        h, w = field.shape[:2]
-        out = cv2.resize(field, self.ba_size, interpolation=cv2.INTER_AREA)
-        if vector:
-            out = out * np.array([self.ba_size[0] / w, self.ba_size[1] / h], dtype=np.float32)
-        return out.astype(np.float32)
+        return _resized(field, self.ba_size, vector, cv2.INTER_AREA)
 
     def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
         return self._to_ba(self._raw(a, b), vector=True)
