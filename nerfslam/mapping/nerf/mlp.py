@@ -6,7 +6,7 @@ out-of-place ReLU, 4x slower than in place, and 17 ms in its backward, against ~
 plus dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
 parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
 modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, rows in
-cache-sized chunks through all layers, hidden activations recomputed by the backward.  On CPU each
+cache-sized chunks through all layers, forward and backward.  On CPU each
 layer is oneDNN's linear with the bias and ReLU fused into the product (the op torch.compile emits;
 :func:`linear`): ``addmm`` first copies the broadcast bias into its output, and ReLU then passes
 over it again (7.8 against 10.7 ms for a (196608, 64) x (64, 64) bf16 layer, one thread).
@@ -60,28 +60,23 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, rel
 
 
 CPU_CHUNK_ROWS = 8192
-"""Rows that pass through all layers together on CPU, forward and backward, so that a training step
-never holds a batch's hidden activations (N x 64 floats per hidden layer; the backward recomputes a
-chunk's): a mapping run's peak RSS fell from 1914 to 1436 MB (ablation_depth raw depth, 320x240, two
-threads, AVX2 EPYC).  A chunk's activations (2 MiB in float32) also stay in cache from one layer to
-the next: alone, a (196608, 64) x (64, 64) layer's forward took 43 ms in one call and 21-22 ms in
-chunks of 4096-16384 rows (one thread).  In a whole mapper step that left 666 against 693 ms on one
-thread and no difference on two (4096 rays x 48 samples, medians of 8-12 interleaved steps): the
-recomputed forward costs about what the cache saves.  On other devices the batch is one chunk."""
+"""Rows that pass through all layers together on CPU, forward and backward.  A chunk's activations
+(2 MiB in float32) stay in cache from one layer to the next: alone, a (196608, 64) x (64, 64)
+layer's forward took 43 ms in one call and 21-22 ms in chunks of 4096-16384 rows (one thread).
+The forward writes each chunk's
+hidden activations into the batch's buffers for the backward, which reads them chunk by chunk.
+Against the unchunked MLP, in mapper steps of 4096 rays x 48 samples (medians of 8 interleaved
+steps, two threads, AVX2 EPYC): 325 -> 279 ms with oneDNN and ATen at AVX2, 439 -> 447 ms with
+them at SSE4.1 and the scalar hash kernel (776 -> 809 ms on one thread); and a mapping run's peak
+RSS 1914 -> 1647 MB (ablation_depth raw depth, 320x240).  Recomputing the activations in the
+backward instead held 1436 MB, but cost a forward: 505 ms a step at SSE4.1 (921 on one thread),
+where products are slow.  On other devices the batch is one chunk."""
 
 
 def _chunks(rows: int, device: torch.device) -> list[slice]:
     """Row slices of a batch of ``rows`` (see :data:`CPU_CHUNK_ROWS`)."""
     step = CPU_CHUNK_ROWS if device.type == "cpu" else max(rows, 1)
     return [slice(start, start + step) for start in range(0, rows, step)]
-
-
-def _hidden(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor]) -> list[torch.Tensor]:
-    """``x`` followed by the rectified output of every hidden layer: the inputs of all layers."""
-    inputs = [x]
-    for w, b in zip(weights[:-1], biases[:-1]):
-        inputs.append(linear(inputs[-1], w, b, relu=True))
-    return inputs
 
 
 def _weight_gradient(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
@@ -97,9 +92,7 @@ class _ReluMLPFunction(torch.autograd.Function):
     ``params`` are ``(W_0, b_0, W_1, b_1, ...)`` with ``W_i (out_i, in_i)``.  Returns ``(N, out)`` in
     ``dtype``; gradients come back in the dtypes of ``x`` and the parameters.
 
-    Rows go through in chunks (:data:`CPU_CHUNK_ROWS`), and the backward recomputes a chunk's hidden
-    activations rather than keeping the whole batch's (which, kept, also made the backward slower:
-    316 against 256 ms for the colour MLP's forward and backward of 196608 rows, one thread)."""
+    Rows go through in chunks (:data:`CPU_CHUNK_ROWS`), forward and backward."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, dtype: torch.dtype, *params: torch.Tensor) -> torch.Tensor:
@@ -107,36 +100,40 @@ class _ReluMLPFunction(torch.autograd.Function):
         biases = [b.to(dtype) for b in params[1::2]]
         ctx.x_dtype = x.dtype
         x = x.to(dtype)
+        hidden = [x.new_empty(x.shape[0], w.shape[0]) for w in weights[:-1]]
         out = x.new_empty(x.shape[0], weights[-1].shape[0])
         for rows in _chunks(x.shape[0], x.device):
-            out[rows] = linear(_hidden(x[rows], weights, biases)[-1], weights[-1], biases[-1], relu=False)
-        ctx.save_for_backward(x, *weights, *biases)
+            h = x[rows]
+            for buffer, w, b in zip(hidden, weights[:-1], biases[:-1]):
+                h = buffer[rows] = linear(h, w, b, relu=True)
+            out[rows] = linear(h, weights[-1], biases[-1], relu=False)
+        ctx.save_for_backward(x, *hidden, *weights)
         ctx.param_dtypes = [p.dtype for p in params]
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor):
-        x, *saved = ctx.saved_tensors
+        saved = ctx.saved_tensors
         layers = len(saved) // 2
-        weights, biases = saved[:layers], saved[layers:]
+        inputs, weights = saved[:layers], saved[layers:]
         # The input gradient's product is a linear layer with the transposed weight (oneDNN's fused
         # linear beats a matmul of the weight: 21 against 27 ms per 196608 x 64 x 64, one thread).
         transposed = [w.t().contiguous() for w in weights]
-        grad = grad.to(x.dtype)
+        grad = grad.to(weights[0].dtype)
         weight_grads = [torch.zeros(w.shape, dtype=dtype, device=w.device) for w, dtype in zip(weights, ctx.param_dtypes[0::2])]
-        bias_grads = [torch.zeros(b.shape, dtype=dtype, device=b.device) for b, dtype in zip(biases, ctx.param_dtypes[1::2])]
-        grad_x = torch.empty_like(x) if ctx.needs_input_grad[0] else None
-        for rows in _chunks(x.shape[0], x.device):
-            inputs = _hidden(x[rows], weights, biases)
+        bias_grads = [torch.zeros(w.shape[0], dtype=dtype, device=w.device) for w, dtype in zip(weights, ctx.param_dtypes[1::2])]
+        grad_x = torch.empty_like(inputs[0]) if ctx.needs_input_grad[0] else None
+        for rows in _chunks(grad.shape[0], grad.device):
             g = grad[rows]
             for i in reversed(range(layers)):
-                weight_grads[i].add_(_weight_gradient(g, inputs[i]))
+                layer_input = inputs[i][rows]
+                weight_grads[i].add_(_weight_gradient(g, layer_input))
                 bias_grads[i].add_(g.sum(0, dtype=bias_grads[i].dtype))
                 if i > 0 or grad_x is not None:
                     g = linear(g, transposed[i], None, relu=False)
                     if i > 0:  # through the ReLU that made inputs[i], in place
-                        g = torch.ops.aten.threshold_backward.grad_input(g, inputs[i], 0, grad_input=g)
+                        g = torch.ops.aten.threshold_backward.grad_input(g, layer_input, 0, grad_input=g)
             if grad_x is not None:
                 grad_x[rows] = g
         param_grads = [g for pair in zip(weight_grads, bias_grads) for g in pair]
