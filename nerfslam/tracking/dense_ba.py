@@ -44,6 +44,7 @@ from nerfslam.geometry.lie import se3_inverse
 from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, project_edges
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
+from nerfslam.tracking.depth_fill import fill_inverse_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
 
 
@@ -76,6 +77,10 @@ class DenseBAConfig(ComponentConfig):
     worse) and the mean depth error on 9 (lounge 94 -> 19 cm; kitchen 26.8 -> 29.4 got worse) at
     about the same frames/s; ``seeded_neighbors: 2`` more so, at about 25 % fewer frames/s.  The default
     stays 0 until the committed results are regenerated with it (every tracked run changes)."""
+    fill_smoothness: float = 0.0
+    """Edge-aware fill of the packets' depths where the flow measured little, after the BA
+    (:mod:`nerfslam.tracking.depth_fill`): the smoothness weight over the median information; 0
+    sends the BA's depths as they are."""
     keyframe_flow_px: float = 2.5
     """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this (BA pixels)."""
     iterations: int = 4
@@ -115,13 +120,13 @@ class DenseBAConfig(ComponentConfig):
 
     def __post_init__(self) -> None:
         for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
-                        ("fixed_keyframes", self.fixed_keyframes >= 1),
+                        ("fixed_keyframes", self.fixed_keyframes >= 1), ("fill_smoothness", self.fill_smoothness >= 0),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
                         ("init_min_consistent", 0 <= self.init_min_consistent <= 1)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
-                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, neighbors >= 1, init_subsets >= 0, "
+                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, neighbors >= 1, init_subsets >= 0, "
                                   "init_max_disagreement_deg in (0, 180], init_min_consistent in [0, 1])")
 
 
@@ -442,10 +447,11 @@ class DenseBATracker:
         depth_variances = marginals.depth_variances.view(-1, h, w).float()
         measured = ((result.inv_depth > bounds.min_inverse_depth * 1.001) & (result.inv_depth < bounds.max_inverse_depth * 0.999)
                     ).view(-1, h, w) & torch.isfinite(depth_variances) & (depth_variances > 0)
-        depth, variance = upsample_depth(
-            (1.0 / result.inv_depth).view(-1, h, w).float(), depth_variances,
-            self.intrinsics.height, self.intrinsics.width, valid=measured,
-        )
+        depth = (1.0 / result.inv_depth).view(-1, h, w).float()
+        if self.config.fill_smoothness > 0:
+            depth, depth_variances = self._filled(depth, torch.where(measured, depth_variances, torch.inf))
+            measured = torch.isfinite(depth_variances)
+        depth, variance = upsample_depth(depth, depth_variances, self.intrinsics.height, self.intrinsics.width, valid=measured)
         return KeyframePacket(
             frame_ids=torch.tensor([kf.frame_id for kf in self.keyframes], dtype=torch.int64),
             poses=self.poses.float().cpu(),
@@ -456,3 +462,16 @@ class DenseBATracker:
             intrinsics=self.intrinsics,
             frame_index=int(frame_index),
         )
+
+    def _filled(self, depth: torch.Tensor, variance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The window's z-depths and their variances ``(K, h, w)`` (inf where unmeasured) after the
+        edge-aware fill of :mod:`nerfslam.tracking.depth_fill`, which works on inverse depths:
+        ``var(1/z) = var(z) / z^4`` to first order, both ways."""
+        h, w = depth.shape[1:]
+        filled = []
+        for kf, z, var in zip(self.keyframes, depth.double().cpu().numpy(), variance.double().cpu().numpy()):
+            grey = cv2.resize(kf.flow_image.gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
+            rho, var_rho = fill_inverse_depth(1.0 / z, var / z**4, grey, self.config.fill_smoothness)
+            filled.append((1.0 / rho, var_rho / rho**4))
+        z, var = (torch.from_numpy(np.stack(parts)).to(depth) for parts in zip(*filled))
+        return z, var

@@ -71,16 +71,17 @@ def test_slug_is_filesystem_safe():
     assert "/" not in slug("../../etc")
 
 
-def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour():
-    """tracker.seeded_neighbors came after finished runs: at 0 (what they computed) a config keeps the
-    hash it had without the key; any other value is a new run.  (The committed results' hashes,
-    checked in test_reproduce.py, pin the first half against real runs.)"""
+@pytest.mark.parametrize("key, value", [("seeded_neighbors", 1), ("fill_smoothness", 10.0)])
+def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, value):
+    """tracker.seeded_neighbors and tracker.fill_smoothness came after finished runs: at 0 (what they
+    computed) a config keeps the hash it had without the key; any other value is a new run.  (The
+    committed results' hashes, checked in test_reproduce.py, pin the first half against real runs.)"""
     from nerfslam.config.sweep import config_hash
 
     experiment = load_experiment(REPO / "conf" / "ablation_depth.yaml")
     base = experiment.runs[0].config
-    assert base.tracker.seeded_neighbors == 0
-    seeded = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, seeded_neighbors=1))
-    assert config_hash(seeded) != config_hash(base)
+    assert getattr(base.tracker, key) == 0
+    changed = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **{key: value}))
+    assert config_hash(changed) != config_hash(base)
     committed = json.loads((REPO / "results" / "ablation_depth" / "runs" / experiment.runs[0].run_id / "results.json").read_text())
     assert committed["config_hash"] == config_hash(base)

@@ -365,7 +365,7 @@ def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
 
 
 @pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5",
-                                      "tracker.fixed_keyframes=0"])
+                                      "tracker.fixed_keyframes=0", "tracker.fill_smoothness=-1"])
 def test_bad_tracker_settings_fail_when_the_config_loads(override):
     """Before any run starts (so --dry-run catches them), naming the key."""
     from pathlib import Path
@@ -398,3 +398,20 @@ def test_known_poses_give_metric_depths_on_those_poses(short_sequence):
     with pytest.raises(ValueError, match="frame 3: known_poses has no pose"):
         for frame in frames[:4]:
             short.track(frame.observation())
+
+
+def test_filled_depths_stay_metric_on_known_poses(short_sequence):
+    """With the depth fill on, the diagnostic's depths are as close to the truth as the BA's, and
+    every sent depth has a finite, positive variance."""
+    intrinsics, frames = short_sequence
+    truth = np.stack([f.c2w for f in frames])
+    config = lookup("tracker", "dense_ba").config_cls(window=4, fill_smoothness=10.0)
+    tracker = build("tracker", config, intrinsics=intrinsics, seed=0, known_poses=truth)
+    for frame in frames:
+        tracker.track(frame.observation())
+    final = tracker.finish()
+    for depth, variance, index in zip(final.depths.numpy(), final.depth_variances.numpy(), final.frame_ids.tolist()):
+        valid = depth > 0
+        relative = np.abs(depth[valid] - frames[index].depth[valid]) / frames[index].depth[valid]
+        assert valid.mean() > 0.9 and np.median(relative) < 0.02 and relative.mean() < 0.05
+        assert np.isfinite(variance[valid]).all() and (variance[valid] > 0).all()
