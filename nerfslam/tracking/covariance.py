@@ -210,7 +210,8 @@ def upsample_depth(
     mask = torch.ones_like(depth) if valid is None else valid.to(depth.dtype)
     z = depth * mask
     # float64: the spread is a difference of two near-equal sums of squared depths.
-    stacked = torch.stack([z, variance * mask, z * depth, mask], dim=1).double()
+    # (an invalid pixel's variance may be inf: masked by selection, since inf * 0 is NaN)
+    stacked = torch.stack([z, torch.where(mask > 0, variance, 0.0), z * depth, mask], dim=1).double()
     up = torch.nn.functional.interpolate(stacked, size=(height, width), mode="bilinear", align_corners=False)
     weight = up[:, 3]
     keep = weight >= 0.5

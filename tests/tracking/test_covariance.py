@@ -142,9 +142,10 @@ def test_upsampled_variance_is_the_mixture_of_the_neighbours():
     assert float(up_var[0, 0, 0]) == pytest.approx(0.1)  # on a low-resolution pixel: its own variance
 
 
-def test_upsample_depth_skips_invalid_pixels():
+@pytest.mark.parametrize("invalid_variance", [1e6, float("inf")])
+def test_upsample_depth_skips_invalid_pixels(invalid_variance):
     depth = torch.tensor([[[1.0, 2.0], [3.0, 1000.0]]])
-    variance = torch.tensor([[[0.1, 0.2], [0.3, 1e6]]])
+    variance = torch.tensor([[[0.1, 0.2], [0.3, invalid_variance]]])
     valid = torch.tensor([[[True, True], [True, False]]])
     up_depth, up_var = upsample_depth(depth, variance, 4, 4, valid=valid)
     assert float(up_depth[0, -1, -1]) == 0.0 and float(up_var[0, -1, -1]) == float("inf")  # invalid: depth 0, variance inf

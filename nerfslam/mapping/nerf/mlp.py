@@ -63,14 +63,13 @@ CPU_CHUNK_ROWS = 8192
 """Rows that pass through all layers together on CPU, forward and backward.  A chunk's activations
 (2 MiB in float32) stay in cache from one layer to the next: alone, a (196608, 64) x (64, 64)
 layer's forward took 43 ms in one call and 21-22 ms in chunks of 4096-16384 rows (one thread).
-The forward writes each chunk's
-hidden activations into the batch's buffers for the backward, which reads them chunk by chunk.
-Against the unchunked MLP, in mapper steps of 4096 rays x 48 samples (medians of 8 interleaved
-steps, two threads, AVX2 EPYC): 325 -> 279 ms with oneDNN and ATen at AVX2, 439 -> 447 ms with
-them at SSE4.1 and the scalar hash kernel (776 -> 809 ms on one thread); and a mapping run's peak
-RSS 1914 -> 1647 MB (ablation_depth raw depth, 320x240).  Recomputing the activations in the
-backward instead held 1436 MB, but cost a forward: 505 ms a step at SSE4.1 (921 on one thread),
-where products are slow.  On other devices the batch is one chunk."""
+The forward keeps each chunk's hidden activations for the backward, which goes through the same
+chunks.  Against the unchunked MLP, in mapper steps of 4096 rays x 48 samples (medians of 8
+interleaved steps, two threads, AVX2 EPYC): 325 -> 279 ms with oneDNN and ATen at AVX2, 439 -> 447
+ms with them at SSE4.1 and the scalar hash kernel (776 -> 809 ms on one thread); and a mapping
+run's peak RSS 1914 -> 1647 MB (ablation_depth raw depth, 320x240).  Recomputing the activations
+in the backward instead held 1436 MB, but cost a forward: 505 ms a step at SSE4.1 (921 on one
+thread), where products are slow.  On other devices the batch is one chunk."""
 
 
 def _chunks(rows: int, device: torch.device) -> list[slice]:
@@ -87,12 +86,30 @@ def _weight_gradient(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
     return grad.t() @ inputs if grad.shape[1] <= inputs.shape[1] else (inputs.t() @ grad).t()
 
 
+def _chunked_forward(
+    x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor], keep: bool
+) -> tuple[torch.Tensor, list[list[torch.Tensor]]]:
+    """``x (N, in)`` through the layers chunk by chunk: the output ``(N, out)`` and, when ``keep``,
+    every chunk's hidden activations (the inputs of layers 1, 2, ...)."""
+    out = x.new_empty(x.shape[0], weights[-1].shape[0])
+    hidden = []
+    for rows in _chunks(x.shape[0], x.device):
+        activations = [x[rows]]
+        for w, b in zip(weights[:-1], biases[:-1]):
+            activations.append(linear(activations[-1], w, b, relu=True))
+        out[rows] = linear(activations[-1], weights[-1], biases[-1], relu=False)
+        if keep:
+            hidden.append(activations[1:])
+    return out, hidden
+
+
 class _ReluMLPFunction(torch.autograd.Function):
     """``x (N, in)`` through ``Linear``s with ReLU between them, every product in ``dtype``;
     ``params`` are ``(W_0, b_0, W_1, b_1, ...)`` with ``W_i (out_i, in_i)``.  Returns ``(N, out)`` in
     ``dtype``; gradients come back in the dtypes of ``x`` and the parameters.
 
-    Rows go through in chunks (:data:`CPU_CHUNK_ROWS`), forward and backward."""
+    Rows go through in chunks (:data:`CPU_CHUNK_ROWS`), forward and backward; the chunks' hidden
+    activations wait for the backward on ``ctx`` (intermediates, not inputs or outputs)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, dtype: torch.dtype, *params: torch.Tensor) -> torch.Tensor:
@@ -100,40 +117,33 @@ class _ReluMLPFunction(torch.autograd.Function):
         biases = [b.to(dtype) for b in params[1::2]]
         ctx.x_dtype = x.dtype
         x = x.to(dtype)
-        hidden = [x.new_empty(x.shape[0], w.shape[0]) for w in weights[:-1]]
-        out = x.new_empty(x.shape[0], weights[-1].shape[0])
-        for rows in _chunks(x.shape[0], x.device):
-            h = x[rows]
-            for buffer, w, b in zip(hidden, weights[:-1], biases[:-1]):
-                h = buffer[rows] = linear(h, w, b, relu=True)
-            out[rows] = linear(h, weights[-1], biases[-1], relu=False)
-        ctx.save_for_backward(x, *hidden, *weights)
+        out, ctx.hidden = _chunked_forward(x, weights, biases, keep=True)
+        ctx.save_for_backward(x, *weights)
         ctx.param_dtypes = [p.dtype for p in params]
         return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad: torch.Tensor):
-        saved = ctx.saved_tensors
-        layers = len(saved) // 2
-        inputs, weights = saved[:layers], saved[layers:]
+        x, *weights = ctx.saved_tensors
+        layers = len(weights)
         # The input gradient's product is a linear layer with the transposed weight (oneDNN's fused
         # linear beats a matmul of the weight: 21 against 27 ms per 196608 x 64 x 64, one thread).
         transposed = [w.t().contiguous() for w in weights]
-        grad = grad.to(weights[0].dtype)
+        grad = grad.to(x.dtype)
         weight_grads = [torch.zeros(w.shape, dtype=dtype, device=w.device) for w, dtype in zip(weights, ctx.param_dtypes[0::2])]
         bias_grads = [torch.zeros(w.shape[0], dtype=dtype, device=w.device) for w, dtype in zip(weights, ctx.param_dtypes[1::2])]
-        grad_x = torch.empty_like(inputs[0]) if ctx.needs_input_grad[0] else None
-        for rows in _chunks(grad.shape[0], grad.device):
+        grad_x = torch.empty_like(x) if ctx.needs_input_grad[0] else None
+        for rows, hidden in zip(_chunks(x.shape[0], x.device), ctx.hidden):
+            inputs = [x[rows], *hidden]
             g = grad[rows]
             for i in reversed(range(layers)):
-                layer_input = inputs[i][rows]
-                weight_grads[i].add_(_weight_gradient(g, layer_input))
+                weight_grads[i].add_(_weight_gradient(g, inputs[i]))
                 bias_grads[i].add_(g.sum(0, dtype=bias_grads[i].dtype))
                 if i > 0 or grad_x is not None:
                     g = linear(g, transposed[i], None, relu=False)
                     if i > 0:  # through the ReLU that made inputs[i], in place
-                        g = torch.ops.aten.threshold_backward.grad_input(g, layer_input, 0, grad_input=g)
+                        g = torch.ops.aten.threshold_backward.grad_input(g, inputs[i], 0, grad_input=g)
             if grad_x is not None:
                 grad_x[rows] = g
         param_grads = [g for pair in zip(weight_grads, bias_grads) for g in pair]
@@ -158,4 +168,8 @@ class ReluMLP(nn.Sequential):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         params = [p for layer in self if isinstance(layer, nn.Linear) for p in (layer.weight, layer.bias)]
-        return _ReluMLPFunction.apply(x, self.dtype, *params)
+        if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params)):
+            return _ReluMLPFunction.apply(x, self.dtype, *params)
+        # Without gradients (renders, density snapshots) nothing is kept for a backward.
+        weights, biases = [p.to(self.dtype) for p in params[0::2]], [p.to(self.dtype) for p in params[1::2]]
+        return _chunked_forward(x.to(self.dtype), weights, biases, keep=False)[0]

@@ -37,6 +37,17 @@ def test_float32_values_and_gradients_equal_torch_layers(layers, chunk_rows, mon
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)  # float32 sums in another order
 
 
+def test_without_gradients_the_same_values_and_no_graph(monkeypatch):
+    monkeypatch.setattr(mlp_module, "CPU_CHUNK_ROWS", 16)
+    torch.manual_seed(3)
+    mlp = ReluMLP(7, 16, 2, 5)
+    x = torch.randn(50, 7)
+    with torch.no_grad():
+        out = mlp(x)
+    assert out.grad_fn is None
+    torch.testing.assert_close(out, _reference(mlp, x).detach(), rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("chunk_rows", [mlp_module.CPU_CHUNK_ROWS, 4])
 def test_gradcheck_in_float64(chunk_rows, monkeypatch):
     monkeypatch.setattr(mlp_module, "CPU_CHUNK_ROWS", chunk_rows)
