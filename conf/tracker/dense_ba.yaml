@@ -7,7 +7,7 @@ window: 8               # keyframes in the optimised window
 fixed_keyframes: 4      # poses of the window's oldest 4 held fixed in its BA (they carry the scale on)
 neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors
 seeded_neighbors: 0     # ... and to this many before those, DIS seeded by the poses' and depths' prediction
-fill_smoothness: 0.0    # edge-aware fill of the depths the flow left weak (smoothness / median information; 0: off)
+fill_smoothness: 0.0    # edge-aware smoothing that fills the depths the flow left weak (weight / median information; 0: off)
 keyframe_flow_px: 2.5   # new keyframe when the mean flow from the last one exceeds this (BA pixels)
 iterations: 4           # most LM iterations per new keyframe
 motion_iterations: 3    # most motion-only LM iterations initialising a new keyframe's pose

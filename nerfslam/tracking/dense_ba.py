@@ -20,9 +20,10 @@ Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow nois
 pixels), so the covariances are in map units.  The packet's covariances are those of the BA's
 system scaled by its a-posteriori variance factor
 (:func:`~nerfslam.tracking.ba_problem.linearize`): they describe the residuals the flow left in
-this window, not the noise ``flow_noise_px`` assumed.  Packet depths are ``1 / rho`` upsampled to
+this window, not the noise ``flow_noise_px`` assumed.  Packet depths are ``1 / rho``, filled where the
+flow measured little when ``fill_smoothness`` is set (:mod:`nerfslam.tracking.depth_fill`), upsampled to
 the image (:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose inverse depth sits
-at a clamp bound was never measured and is sent invalid (depth 0, variance inf).  The fixed
+at a clamp bound was never measured and is sent invalid (depth 0, variance inf), unless filled.  The fixed
 keyframes of the window are the gauge: their pose covariances are zero.
 
 Per-pixel terms are float32 and the normal equations float64.  The work is many small tensor
@@ -80,7 +81,13 @@ class DenseBAConfig(ComponentConfig):
     fill_smoothness: float = 0.0
     """Edge-aware fill of the packets' depths where the flow measured little, after the BA
     (:mod:`nerfslam.tracking.depth_fill`): the smoothness weight over the median information; 0
-    sends the BA's depths as they are."""
+    sends the BA's depths as they are.  It smooths the whole map along the image: only pixels well
+    above the median information keep their own values.  At 10 (``depth_calibration``, one
+    thread) the mean depth error fell on all 10 benchmark scenes (diorama 15.9 -> 14.0 cm, lounge
+    94.1 -> 24.0, kitchen 26.8 -> 20.7, gallery 34.0 -> 27.6) and ``within_1sigma`` rose on all 10
+    (diorama 0.66 -> 0.73, library 0.29 -> 0.35); the TUM clip's got worse (median 36.7 -> 44.7
+    cm), and the tracker made 26-34 % fewer frames/s (diorama 17.9 -> 13.2).  The default stays 0
+    until the committed results are regenerated with it."""
     keyframe_flow_px: float = 2.5
     """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this (BA pixels)."""
     iterations: int = 4
@@ -466,11 +473,12 @@ class DenseBATracker:
     def _filled(self, depth: torch.Tensor, variance: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The window's z-depths and their variances ``(K, h, w)`` (inf where unmeasured) after the
         edge-aware fill of :mod:`nerfslam.tracking.depth_fill`, which works on inverse depths:
-        ``var(1/z) = var(z) / z^4`` to first order, both ways."""
+        ``var(1/z) = var(z) / z^4`` to first order, both ways (where a filled value mixes depths
+        across an edge, the far side's depth variance comes out low)."""
         h, w = depth.shape[1:]
         filled = []
         for kf, z, var in zip(self.keyframes, depth.double().cpu().numpy(), variance.double().cpu().numpy()):
-            grey = cv2.resize(kf.flow_image.gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64) / 255.0
+            grey = cv2.resize(cv2.cvtColor(kf.image.numpy(), cv2.COLOR_RGB2GRAY), (w, h), interpolation=cv2.INTER_AREA)
             rho, var_rho = fill_inverse_depth(1.0 / z, var / z**4, grey, self.config.fill_smoothness)
             filled.append((1.0 / rho, var_rho / rho**4))
         z, var = (torch.from_numpy(np.stack(parts)).to(depth) for parts in zip(*filled))

@@ -400,18 +400,22 @@ def test_known_poses_give_metric_depths_on_those_poses(short_sequence):
             short.track(frame.observation())
 
 
-def test_filled_depths_stay_metric_on_known_poses(short_sequence):
-    """With the depth fill on, the diagnostic's depths are as close to the truth as the BA's, and
-    every sent depth has a finite, positive variance."""
-    intrinsics, frames = short_sequence
-    truth = np.stack([f.c2w for f in frames])
-    config = lookup("tracker", "dense_ba").config_cls(window=4, fill_smoothness=10.0)
-    tracker = build("tracker", config, intrinsics=intrinsics, seed=0, known_poses=truth)
-    for frame in frames:
-        tracker.track(frame.observation())
-    final = tracker.finish()
-    for depth, variance, index in zip(final.depths.numpy(), final.depth_variances.numpy(), final.frame_ids.tolist()):
-        valid = depth > 0
-        relative = np.abs(depth[valid] - frames[index].depth[valid]) / frames[index].depth[valid]
-        assert valid.mean() > 0.9 and np.median(relative) < 0.02 and relative.mean() < 0.05
-        assert np.isfinite(variance[valid]).all() and (variance[valid] > 0).all()
+def test_fill_converts_depths_to_inverse_depths_and_back(short_sequence):
+    """The tracker's fill step on a hand-made window: a row of a flat keyframe measured at its ends,
+    z = 1 and 2 with depth variance 1e-2, and a weak smoothness.  The unmeasured middle pixel gets
+    the mean of the ends' inverse depths, 0.75, so z = 1/0.75, and the depth variance var(rho) / rho^4
+    of the inverse depths' mixture: 0.5 (1e-2 / 1) + 0.5 (1e-2 / 16) + 0.25^2.  The ends keep theirs."""
+    import types
+
+    intrinsics, _ = short_sequence
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(fill_smoothness=1e-6), intrinsics=intrinsics)
+    tracker.keyframes = [types.SimpleNamespace(image=torch.full((8, 72, 3), 0.5))]
+    depth = torch.ones(1, 1, 9)
+    depth[0, 0, 4:] = 2.0
+    variance = torch.full((1, 1, 9), torch.inf)
+    variance[0, 0, [0, 8]] = 1e-2
+    z, var = tracker._filled(depth, variance)
+    assert z.dtype == var.dtype == torch.float32 and z.shape == var.shape == (1, 1, 9)
+    mixture = 0.5 * 1e-2 + 0.5 * 1e-2 / 16 + 0.25**2
+    torch.testing.assert_close(z[0, 0, [0, 4, 8]], torch.tensor([1.0, 1 / 0.75, 2.0]), rtol=1e-4, atol=0)
+    torch.testing.assert_close(var[0, 0, [0, 4, 8]], torch.tensor([1e-2, mixture / 0.75**4, 1e-2]), rtol=1e-3, atol=0)

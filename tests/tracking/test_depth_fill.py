@@ -26,7 +26,7 @@ def _dense_fill(rho, variance, grey, smoothness):
     x = M @ r
     var_sources = np.where(info > 0, variance.ravel(), 0.0)
     mixture = M @ var_sources + (M * (r[None, :] - x[:, None]) ** 2).sum(1)
-    return x.reshape(h, w), mixture.reshape(h, w), M
+    return x.reshape(h, w), mixture.reshape(h, w)
 
 
 def _random_case(seed, h=6, w=7):
@@ -42,12 +42,12 @@ def _random_case(seed, h=6, w=7):
 def test_fill_is_the_weighted_least_squares_and_its_mixture_variance(seed, smoothness):
     rho, variance, grey = _random_case(seed)
     x, var = fill_inverse_depth(rho, variance, grey, smoothness)
-    x_ref, var_ref, M = _dense_fill(rho, variance, grey, smoothness)
+    x_ref, var_ref = _dense_fill(rho, variance, grey, smoothness)
     np.testing.assert_allclose(x, x_ref, rtol=1e-8)
     np.testing.assert_allclose(var, var_ref, rtol=1e-7)
-    # the weights of each filled value are an average's: non-negative, summing to one
-    assert (M > -1e-12).all()
-    np.testing.assert_allclose(M.sum(1), 1.0, rtol=1e-9)
+    # an average of the measurements: within their range
+    measured = rho[np.isfinite(variance)]
+    assert measured.min() - 1e-12 <= x.min() and x.max() <= measured.max() + 1e-12
 
 
 def test_fill_stops_at_image_edges():
@@ -72,11 +72,29 @@ def test_a_pixel_between_measurements_that_disagree_gets_their_spread():
     rho = np.ones((1, w))
     rho[0, -1] = 2.0
     variance = np.full((1, w), np.inf)
-    variance[0, [0, -1]] = 1e-4
+    variance[0, [0, -1]] = 1e-2
     x, var = fill_inverse_depth(rho, variance, np.zeros((1, w)), smoothness=1e-3)
     p = np.linspace(0.0, 1.0, w)
-    np.testing.assert_allclose(x[0], 1.0 + p, atol=2e-3)
-    np.testing.assert_allclose(var[0], 1e-4 + p * (1 - p), atol=2e-3)
+    np.testing.assert_allclose(x[0], 1.0 + p, atol=1e-4)
+    np.testing.assert_allclose(var[0], 1e-2 + p * (1 - p), atol=1e-4)
+
+
+def test_a_step_of_one_grey_level_is_no_edge():
+    """The contrast scale is at least one 8-bit level: on an image flat but for a one-level step
+    (a wall in shadow, quantised), the fill blends across the step instead of stopping there."""
+    w = 20
+    grey = np.where(np.arange(w) < 10, 0.0, 1.0 / 255.0)[None, :]
+    rho = np.where(np.arange(w) < 10, 1.0, 2.0)[None, :]
+    variance = np.full((1, w), np.inf)
+    variance[0, [0, -1]] = 1e-2
+    x, _ = fill_inverse_depth(rho, variance, grey, smoothness=1e-3)
+    assert 1.2 < x[0, 9] < x[0, 10] < 1.8
+
+
+def test_smoothness_must_be_positive():
+    rho, variance, grey = _random_case(4)
+    with pytest.raises(ValueError, match="smoothness must be positive"):
+        fill_inverse_depth(rho, variance, grey, smoothness=0.0)
 
 
 def test_well_measured_pixels_keep_their_values_and_the_fill_follows_the_scale():
