@@ -15,7 +15,6 @@ from figure_sweep import tiny_sweep
 from nerfslam.cli import main
 from nerfslam.eval.mesh_metrics import mesh_metrics, subdivided
 from nerfslam.geometry.align import Sim3
-from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Render
 from nerfslam.mapping.nerf.meshing import fused_renders_mesh
 from nerfslam.mesh.export import world_mesh
