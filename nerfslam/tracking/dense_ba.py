@@ -12,9 +12,12 @@ depths, with its depths propagated from the previous keyframe through the flow. 
 and to ``seeded_neighbors`` before those by flow that DIS refines from the flow the current poses and
 depths predict) is bundle-adjusted with its oldest ``fixed_keyframes`` poses fixed (while the window is short,
 fewer, and the scale pinned by a prior; see :mod:`nerfslam.tracking.ba_problem`), and a packet with
-the window's poses, depths and covariances goes out.  The tracker never reads ground truth; a
-diagnostic may hand it the poses instead (``known_poses``), and then the same flow and BA estimate
-the depths alone, in metres: the matcher's own limit, without the tracker's pose errors.
+the window's poses, depths and covariances goes out.  With ``global_ba`` the keyframes that leave
+the window are kept, and the sequence ends with one BA over all of them, linked also by seeded flow
+to earlier keyframes that see the same surfaces (loop edges), whose packet holds every keyframe.
+The tracker never reads ground truth; a diagnostic may hand it the poses instead (``known_poses``),
+and then the same flow and BA estimate the depths alone, in metres: the matcher's own limit,
+without the tracker's pose errors.
 
 Flow confidences become BA weights ``confidence / flow_noise_px^2`` (a flow noise model in BA
 pixels), so the covariances are in map units.  The packet's covariances are those of the BA's
@@ -88,6 +91,17 @@ class DenseBAConfig(ComponentConfig):
     (diorama 0.66 -> 0.73, library 0.29 -> 0.35); the TUM clip's got worse (median 36.7 -> 44.7
     cm), and the tracker made 26-34 % fewer frames/s (diorama 17.9 -> 13.2).  The default stays 0
     until the committed results are regenerated with it."""
+    global_ba: bool = False
+    """At the end of the sequence, one BA over every keyframe (those that left the window are kept,
+    with their depths and edges) and over loop edges between keyframes that never shared a window
+    (``loop_edges``); the last packet then holds every keyframe.  The window BA alone never relates
+    keyframes more than a window apart, so its drift stays."""
+    loop_edges: int = 2
+    """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
+    this many keyframes at least ``window`` before it that see most of the same surfaces: at least
+    ``loop_min_overlap`` of its pixels project, by the current estimates, into their images."""
+    loop_min_overlap: float = 0.5
+    """The share of a keyframe's pixels another must see for a loop edge (see ``loop_edges``)."""
     keyframe_flow_px: float = 2.5
     """A frame becomes a keyframe when its mean flow from the last keyframe exceeds this (BA pixels)."""
     iterations: int = 4
@@ -128,12 +142,13 @@ class DenseBAConfig(ComponentConfig):
     def __post_init__(self) -> None:
         for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
                         ("fixed_keyframes", self.fixed_keyframes >= 1), ("fill_smoothness", self.fill_smoothness >= 0),
+                        ("loop_edges", self.loop_edges >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
                         ("init_min_consistent", 0 <= self.init_min_consistent <= 1)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
-                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, neighbors >= 1, init_subsets >= 0, "
+                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], neighbors >= 1, init_subsets >= 0, "
                                   "init_max_disagreement_deg in (0, 180], init_min_consistent in [0, 1])")
 
 
@@ -189,6 +204,8 @@ class DenseBATracker:
         self.initialized = False
         self._fresh = False  # the newest keyframe has not been through a window BA yet
         self._history: dict[int, torch.Tensor] = {}
+        # With global_ba: keyframes that left the window, their last poses (4, 4) and inverse depths (n,).
+        self._retired: list[tuple[_BAKeyframe, torch.Tensor, torch.Tensor]] = []
 
     # ------------------------------------------------------------------ public API
     def track(self, frame: Frame) -> KeyframePacket | None:
@@ -215,9 +232,18 @@ class DenseBATracker:
         return self._adjust(self.config.iterations, frame.index)
 
     def finish(self) -> KeyframePacket | None:
-        """A last, longer BA of the window and its packet (None if tracking never started)."""
+        """A last, longer BA of the window (with ``global_ba``, of every keyframe) and its packet
+        (None if tracking never started)."""
         if not self.initialized:
             return None
+        if self._retired:
+            self.keyframes = [kf for kf, _, _ in self._retired] + self.keyframes
+            self.poses = torch.cat([torch.stack([pose for _, pose, _ in self._retired]), self.poses])
+            self.inv_depth = torch.cat([torch.stack([rho for _, _, rho in self._retired]), self.inv_depth])
+            for kf, _, _ in self._retired:
+                del self._history[kf.frame_id]
+            self._retired = []
+            self._add_loop_edges()
         return self._adjust(self.config.final_iterations, self.keyframes[-1].frame_id)
 
     def trajectory(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -382,15 +408,37 @@ class DenseBATracker:
         fill = rho[valid].median() if bool(valid.any()) else self.inv_depth[source].median()
         return torch.where(valid, rho, fill).clamp(self.config.ba.min_inverse_depth, self.config.ba.max_inverse_depth)
 
+    def _projection(self, source: int, targets: list[int]):
+        """Window keyframe ``source``'s pixels projected into each of ``targets`` by the current poses
+        and ``source``'s inverse depths (:class:`~nerfslam.tracking.ba_problem.Projection`)."""
+        ii = torch.full((len(targets),), source, device=self.device, dtype=torch.int64)
+        jj = torch.tensor(targets, device=self.device, dtype=torch.int64)
+        edges = Edges(ii, jj, torch.empty(0), torch.empty(0))  # project_edges reads the indices only
+        return project_edges(self.poses, self.inv_depth, self.rays, edges, self.ba_intrinsics)
+
     def _predicted_flow(self, source: int, target: int) -> np.ndarray:
         """``(h, w, 2)`` BA-pixel flow from window keyframe ``source`` to ``target`` that their current
         poses and ``source``'s inverse depths predict (zero where the point is behind ``target``)."""
-        index = torch.tensor([source, target], device=self.device)
-        edge = Edges(index[:1], index[1:], torch.empty(0), torch.empty(0))  # project_edges reads the indices only
-        proj = project_edges(self.poses, self.inv_depth, self.rays, edge, self.ba_intrinsics)
+        proj = self._projection(source, [target])
         grid = torch.from_numpy(self._grid.reshape(-1, 2)).to(proj.uv)
         flow = torch.where(proj.valid[0, :, None], proj.uv[0].T - grid, 0.0)
         return flow.reshape(self.ba_intrinsics.height, self.ba_intrinsics.width, 2).cpu().numpy()
+
+    def _add_loop_edges(self) -> None:
+        """Seeded flow edges from each keyframe to the (at most ``loop_edges``) keyframes at least
+        ``window`` before it that see the largest share of its pixels, if at least
+        ``loop_min_overlap`` (every keyframe in ``self.keyframes``)."""
+        h, w = self.ba_intrinsics.height, self.ba_intrinsics.width
+        for new in range(self.config.window, len(self.keyframes)):
+            earlier = list(range(new - self.config.window + 1))
+            proj = self._projection(new, earlier)
+            u, v = proj.uv.unbind(1)
+            overlap = (proj.valid & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)).float().mean(1)
+            ranked = [earlier[k] for k in overlap.argsort(descending=True).tolist() if overlap[k] >= self.config.loop_min_overlap]
+            for old in ranked[: self.config.loop_edges]:
+                pair = self.flow.pair(self.keyframes[old].flow_image, self.keyframes[new].flow_image,
+                                      self._predicted_flow(old, new), self._predicted_flow(new, old))
+                self._store_pair(self.keyframes[old].frame_id, self.keyframes[new].frame_id, pair)
 
     def _add_keyframe(self, keyframe: _BAKeyframe) -> None:
         """Append a keyframe (flow edges, motion-only pose, propagated depth); drop the oldest beyond
@@ -417,8 +465,11 @@ class DenseBATracker:
         if len(self.keyframes) > self.config.window:
             dropped = self.keyframes.pop(0)
             self._history[dropped.frame_id] = self.poses[0].cpu()
+            if self.config.global_ba:
+                self._retired.append((dropped, self.poses[0], self.inv_depth[0]))
+            else:
+                self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
             self.poses, self.inv_depth = self.poses[1:], self.inv_depth[1:]
-            self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
             new -= 1
         nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
         for old in range(nearest, max(nearest - self.config.seeded_neighbors, -1), -1):

@@ -71,9 +71,9 @@ def test_slug_is_filesystem_safe():
     assert "/" not in slug("../../etc")
 
 
-@pytest.mark.parametrize("key, value", [("seeded_neighbors", 1), ("fill_smoothness", 10.0)])
+@pytest.mark.parametrize("key, value", [("seeded_neighbors", 1), ("fill_smoothness", 10.0), ("global_ba", True)])
 def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, value):
-    """tracker.seeded_neighbors and tracker.fill_smoothness came after finished runs: at 0 (what they
+    """tracker.seeded_neighbors, fill_smoothness and global_ba came after finished runs: at 0 (what they
     computed) a config keeps the hash it had without the key; any other value is a new run.  (The
     committed results' hashes, checked in test_reproduce.py, pin the first half against real runs.)"""
     from nerfslam.config.sweep import config_hash

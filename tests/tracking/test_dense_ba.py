@@ -1,5 +1,6 @@
 """Dense BA: Schur solve vs dense solve, convergence with exact flow, and the tracker end to end."""
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -365,7 +366,8 @@ def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
 
 
 @pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5",
-                                      "tracker.fixed_keyframes=0", "tracker.fill_smoothness=-1"])
+                                      "tracker.fixed_keyframes=0", "tracker.fill_smoothness=-1",
+                                      "tracker.loop_min_overlap=0", "tracker.loop_edges=-1"])
 def test_bad_tracker_settings_fail_when_the_config_loads(override):
     """Before any run starts (so --dry-run catches them), naming the key."""
     from pathlib import Path
@@ -419,3 +421,39 @@ def test_fill_converts_depths_to_inverse_depths_and_back(short_sequence):
     mixture = 0.5 * 1e-2 + 0.5 * 1e-2 / 16 + 0.25**2
     torch.testing.assert_close(z[0, 0, [0, 4, 8]], torch.tensor([1.0, 1 / 0.75, 2.0]), rtol=1e-4, atol=0)
     torch.testing.assert_close(var[0, 0, [0, 4, 8]], torch.tensor([1e-2, mixture / 0.75**4, 1e-2]), rtol=1e-3, atol=0)
+
+
+@pytest.mark.parametrize("min_overlap", [0.5, 1.0])
+def test_global_ba_sends_every_keyframe_with_loop_edges_a_window_apart(short_sequence, min_overlap):
+    """With global_ba the last packet holds every keyframe, with the poses the trajectory reports
+    and that follow the camera; beyond the window's own edges, each keyframe has edges to at most
+    loop_edges keyframes at least a window before it, each of which sees at least min_overlap of
+    its pixels (at 1.0 none does on this sliding camera)."""
+    from nerfslam.eval.metrics import ate_rmse, trajectory_length
+
+    intrinsics, frames = short_sequence
+    config = lookup("tracker", "dense_ba").config_cls(window=4, global_ba=True, loop_edges=1, loop_min_overlap=min_overlap)
+    tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
+    windowed = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None]
+    final = tracker.finish()
+    ids, poses = tracker.trajectory()
+    assert torch.equal(final.frame_ids, ids) and len(ids) > 2 * config.window
+    assert max(len(p) for p in windowed) == config.window
+    torch.testing.assert_close(final.poses, poses)
+    gt = torch.from_numpy(np.stack([frames[int(i)].c2w[:3, 3] for i in ids]))
+    assert ate_rmse(poses[:, :3, 3], gt)[0] < 0.02 * trajectory_length(gt)
+    index = {int(i): k for k, i in enumerate(ids)}
+    loops = [(index[a], index[b]) for a, b in tracker.edges if index[b] - index[a] > config.neighbors]
+    assert all(b - a >= config.window for a, b in loops)
+    assert max(collections.Counter(b for _, b in loops).values(), default=0) <= config.loop_edges
+    if min_overlap == 1.0:
+        assert not loops
+    else:
+        assert loops
+        for a, b in loops:
+            proj = tracker._projection(b, [a])
+            u, v = proj.uv[0]
+            h, w = tracker.ba_intrinsics.height, tracker.ba_intrinsics.width
+            inside = proj.valid[0] & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+            # (measured before the global BA moved the poses; after it, still most of the pixels)
+            assert float(inside.float().mean()) > 0.4
