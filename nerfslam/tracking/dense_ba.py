@@ -61,7 +61,7 @@ class DenseBAConfig(ComponentConfig):
     ba_downsample: int = 4
     """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms)."""
     window: int = 8
-    """Keyframes in the optimised window (the oldest is dropped beyond this)."""
+    """Keyframes in the optimised window (the oldest leaves it beyond this)."""
     fixed_keyframes: int = 4
     """The window BA holds the poses of this many of its oldest keyframes fixed (at most all but
     two of them; at least the first, the gauge).  Holding only the first and pinning the scale by
@@ -95,11 +95,16 @@ class DenseBAConfig(ComponentConfig):
     """At the end of the sequence, one BA over every keyframe (those that left the window are kept,
     with their depths and edges) and over loop edges between keyframes that never shared a window
     (``loop_edges``); the last packet then holds every keyframe.  The window BA alone never relates
-    keyframes more than a window apart, so its drift stays."""
+    keyframes more than a window apart, so its drift stays.  On, with ``depth_calibration`` (one
+    thread): ATE lower on all 10 benchmark scenes and the TUM clip (library 5.81 -> 1.54, gallery
+    5.83 -> 3.91, office 2.44 -> 0.97, attic 3.27 -> 1.85 cm; TUM 0.67 -> 0.60), mean depth error
+    lower on all 11 (library 33.1 -> 16.5, workshop 16.1 -> 10.3 cm).  The default stays off until
+    the committed results are regenerated with it (every tracked run changes)."""
     loop_edges: int = 2
     """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
-    this many keyframes at least ``window`` before it that see most of the same surfaces: at least
-    ``loop_min_overlap`` of its pixels project, by the current estimates, into their images."""
+    this many keyframes at least ``window`` before it that see the same surfaces: at least
+    ``loop_min_overlap`` of its pixels project, by the current estimates, into their images (the
+    most first)."""
     loop_min_overlap: float = 0.5
     """The share of a keyframe's pixels another must see for a loop edge (see ``loop_edges``)."""
     keyframe_flow_px: float = 2.5
@@ -232,8 +237,9 @@ class DenseBATracker:
         return self._adjust(self.config.iterations, frame.index)
 
     def finish(self) -> KeyframePacket | None:
-        """A last, longer BA of the window (with ``global_ba``, of every keyframe) and its packet
-        (None if tracking never started)."""
+        """A last, longer BA of the window (with ``global_ba``, of every keyframe, the sequence's
+        first ``fixed_keyframes`` held fixed) and its packet (None if tracking never started).  It
+        ends the sequence: no frame may follow."""
         if not self.initialized:
             return None
         if self._retired:
@@ -409,7 +415,7 @@ class DenseBATracker:
         return torch.where(valid, rho, fill).clamp(self.config.ba.min_inverse_depth, self.config.ba.max_inverse_depth)
 
     def _projection(self, source: int, targets: list[int]):
-        """Window keyframe ``source``'s pixels projected into each of ``targets`` by the current poses
+        """Keyframe ``source``'s pixels projected into each of ``targets`` by the current poses
         and ``source``'s inverse depths (:class:`~nerfslam.tracking.ba_problem.Projection`)."""
         ii = torch.full((len(targets),), source, device=self.device, dtype=torch.int64)
         jj = torch.tensor(targets, device=self.device, dtype=torch.int64)
@@ -417,7 +423,7 @@ class DenseBATracker:
         return project_edges(self.poses, self.inv_depth, self.rays, edges, self.ba_intrinsics)
 
     def _predicted_flow(self, source: int, target: int) -> np.ndarray:
-        """``(h, w, 2)`` BA-pixel flow from window keyframe ``source`` to ``target`` that their current
+        """``(h, w, 2)`` BA-pixel flow from keyframe ``source`` to ``target`` that their current
         poses and ``source``'s inverse depths predict (zero where the point is behind ``target``)."""
         proj = self._projection(source, [target])
         grid = torch.from_numpy(self._grid.reshape(-1, 2)).to(proj.uv)
@@ -427,14 +433,18 @@ class DenseBATracker:
     def _add_loop_edges(self) -> None:
         """Seeded flow edges from each keyframe to the (at most ``loop_edges``) keyframes at least
         ``window`` before it that see the largest share of its pixels, if at least
-        ``loop_min_overlap`` (every keyframe in ``self.keyframes``)."""
+        ``loop_min_overlap`` (every keyframe in ``self.keyframes``).  Each keyframe's pixels are
+        projected into every earlier one: quadratic in the keyframes (0.6 s at 120)."""
+        if self.config.loop_edges == 0:
+            return
         h, w = self.ba_intrinsics.height, self.ba_intrinsics.width
         for new in range(self.config.window, len(self.keyframes)):
             earlier = list(range(new - self.config.window + 1))
             proj = self._projection(new, earlier)
             u, v = proj.uv.unbind(1)
             overlap = (proj.valid & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)).float().mean(1)
-            ranked = [earlier[k] for k in overlap.argsort(descending=True).tolist() if overlap[k] >= self.config.loop_min_overlap]
+            shares = overlap.tolist()
+            ranked = sorted((k for k in earlier if shares[k] >= self.config.loop_min_overlap), key=lambda k: -shares[k])
             for old in ranked[: self.config.loop_edges]:
                 pair = self.flow.pair(self.keyframes[old].flow_image, self.keyframes[new].flow_image,
                                       self._predicted_flow(old, new), self._predicted_flow(new, old))
@@ -464,9 +474,9 @@ class DenseBATracker:
         self._fresh = True
         if len(self.keyframes) > self.config.window:
             dropped = self.keyframes.pop(0)
-            self._history[dropped.frame_id] = self.poses[0].cpu()
-            if self.config.global_ba:
-                self._retired.append((dropped, self.poses[0], self.inv_depth[0]))
+            self._history[dropped.frame_id] = self.poses[0].cpu().clone()
+            if self.config.global_ba:  # copies: a row view would keep the whole window's storage
+                self._retired.append((dropped, self.poses[0].clone(), self.inv_depth[0].clone()))
             else:
                 self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
             self.poses, self.inv_depth = self.poses[1:], self.inv_depth[1:]

@@ -425,35 +425,44 @@ def test_fill_converts_depths_to_inverse_depths_and_back(short_sequence):
 
 @pytest.mark.parametrize("min_overlap", [0.5, 1.0])
 def test_global_ba_sends_every_keyframe_with_loop_edges_a_window_apart(short_sequence, min_overlap):
-    """With global_ba the last packet holds every keyframe, with the poses the trajectory reports
-    and that follow the camera; beyond the window's own edges, each keyframe has edges to at most
-    loop_edges keyframes at least a window before it, each of which sees at least min_overlap of
-    its pixels (at 1.0 none does on this sliding camera)."""
+    """With global_ba the window packets are those without it, bit for bit, and the last packet holds
+    every keyframe, with the poses the trajectory reports.  The edges finish() adds go from each
+    keyframe to at most loop_edges keyframes at least a window before it, each of which sees at
+    least min_overlap of its pixels (at 1.0 none does on this sliding camera); with them the
+    trajectory is closer to the truth than the window BA's."""
     from nerfslam.eval.metrics import ate_rmse, trajectory_length
 
     intrinsics, frames = short_sequence
-    config = lookup("tracker", "dense_ba").config_cls(window=4, global_ba=True, loop_edges=1, loop_min_overlap=min_overlap)
-    tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
-    windowed = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None]
-    final = tracker.finish()
-    ids, poses = tracker.trajectory()
-    assert torch.equal(final.frame_ids, ids) and len(ids) > 2 * config.window
-    assert max(len(p) for p in windowed) == config.window
-    torch.testing.assert_close(final.poses, poses)
-    gt = torch.from_numpy(np.stack([frames[int(i)].c2w[:3, 3] for i in ids]))
-    assert ate_rmse(poses[:, :3, 3], gt)[0] < 0.02 * trajectory_length(gt)
+    gt = lambda ids: torch.from_numpy(np.stack([frames[int(i)].c2w[:3, 3] for i in ids]))
+    runs = {}
+    for global_ba in (False, True):
+        config = lookup("tracker", "dense_ba").config_cls(window=4, global_ba=global_ba, loop_edges=1, loop_min_overlap=min_overlap)
+        tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
+        windowed = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None]
+        edges_before = set(tracker.edges)
+        final = tracker.finish()
+        ids, poses = tracker.trajectory()
+        runs[global_ba] = (tracker, windowed, edges_before, final, ids, ate_rmse(poses[:, :3, 3], gt(ids))[0])
+    window_run, global_run = runs[False], runs[True]
+    for a, b in zip(window_run[1], global_run[1], strict=True):
+        assert torch.equal(a.poses, b.poses) and torch.equal(a.depths, b.depths)
+    tracker, windowed, edges_before, final, ids, ate = global_run
+    assert torch.equal(final.frame_ids, ids) and len(ids) > 2 * tracker.config.window
+    assert torch.equal(ids, window_run[4]) and max(len(p) for p in windowed) == tracker.config.window
     index = {int(i): k for k, i in enumerate(ids)}
-    loops = [(index[a], index[b]) for a, b in tracker.edges if index[b] - index[a] > config.neighbors]
-    assert all(b - a >= config.window for a, b in loops)
-    assert max(collections.Counter(b for _, b in loops).values(), default=0) <= config.loop_edges
+    loops = [(index[a], index[b]) for a, b in set(tracker.edges) - edges_before if index[a] < index[b]]
+    assert len(set(tracker.edges) - edges_before) == 2 * len(loops)  # both ways
+    assert all(b - a >= tracker.config.window for a, b in loops)
+    assert max(collections.Counter(b for _, b in loops).values(), default=0) <= tracker.config.loop_edges
+    assert ate < 0.02 * trajectory_length(gt(ids))
     if min_overlap == 1.0:
         assert not loops
-    else:
-        assert loops
-        for a, b in loops:
-            proj = tracker._projection(b, [a])
-            u, v = proj.uv[0]
-            h, w = tracker.ba_intrinsics.height, tracker.ba_intrinsics.width
-            inside = proj.valid[0] & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
-            # (measured before the global BA moved the poses; after it, still most of the pixels)
-            assert float(inside.float().mean()) > 0.4
+        return
+    assert loops and ate < 0.9 * window_run[5]
+    h, w = tracker.ba_intrinsics.height, tracker.ba_intrinsics.width
+    for a, b in loops:
+        proj = tracker._projection(b, [a])
+        u, v = proj.uv[0]
+        inside = proj.valid[0] & (u > -0.5) & (u < w - 0.5) & (v > -0.5) & (v < h - 0.5)
+        # (chosen before the global BA moved the poses; after it, still most of the pixels)
+        assert float(inside.float().mean()) > 0.4
