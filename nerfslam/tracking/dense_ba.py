@@ -98,8 +98,10 @@ class DenseBAConfig(ComponentConfig):
     keyframes more than a window apart, so its drift stays.  On, with ``depth_calibration`` (one
     thread): ATE lower on all 10 benchmark scenes and the TUM clip (library 5.81 -> 1.54, gallery
     5.83 -> 3.91, office 2.44 -> 0.97, attic 3.27 -> 1.85 cm; TUM 0.67 -> 0.60), mean depth error
-    lower on all 11 (library 33.1 -> 16.5, workshop 16.1 -> 10.3 cm).  The default stays off until
-    the committed results are regenerated with it (every tracked run changes)."""
+    lower on all 11 (library 33.1 -> 16.5, workshop 16.1 -> 10.3 cm); the end costs about as much
+    as the tracking before it (frames / total time: diorama 15.3 -> 9.5, library 11.5 -> 6.5).  The
+    default stays off until the committed results are regenerated with it (every tracked run
+    changes)."""
     loop_edges: int = 2
     """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
     this many keyframes at least ``window`` before it that see the same surfaces: at least
