@@ -81,14 +81,22 @@ def test_a_pixel_between_measurements_that_disagree_gets_their_spread():
 
 def test_a_step_of_one_grey_level_is_no_edge():
     """The contrast scale is at least one 8-bit level: on an image flat but for a one-level step
-    (a wall in shadow, quantised), the fill blends across the step instead of stopping there."""
+    (a wall in shadow, quantised), the step's weight is exp(-1/2) of the others', not a barrier.
+    The fill of a row measured at its ends is then a chain of conductances, each end tied to its
+    measurement by its information c: the value at a pixel is the ends' mix by the resistance
+    between them, 1/c at each end plus 1 / (lambda w) per link."""
     w = 20
     grey = np.where(np.arange(w) < 10, 0.0, 1.0 / 255.0)[None, :]
     rho = np.where(np.arange(w) < 10, 1.0, 2.0)[None, :]
     variance = np.full((1, w), np.inf)
     variance[0, [0, -1]] = 1e-2
     x, _ = fill_inverse_depth(rho, variance, grey, smoothness=1e-3)
-    assert 1.2 < x[0, 9] < x[0, 10] < 1.8
+    c, lam = 1e2, 1e-3 * 1e2
+    link = np.full(w - 1, 1.0 / lam)
+    link[9] /= np.exp(-0.5)  # the step between pixels 9 and 10
+    resistance_to = 1.0 / c + np.r_[0.0, np.cumsum(link)]  # from the first measurement to each pixel
+    expected = 1.0 + resistance_to / (resistance_to[-1] + 1.0 / c)
+    np.testing.assert_allclose(x[0], expected, rtol=1e-9)
 
 
 def test_smoothness_must_be_positive():
