@@ -164,6 +164,7 @@ class _BAKeyframe:
     frame_id: int
     image: torch.Tensor  # (H, W, 3) float32 CPU
     flow_image: FlowImage
+    grey: np.ndarray | None = None  # (h, w) float32 on the BA grid, made by the first depth fill
 
 
 @register("tracker", "dense_ba", DenseBAConfig)
@@ -448,9 +449,14 @@ class DenseBATracker:
             shares = overlap.tolist()
             ranked = sorted((k for k in earlier if shares[k] >= self.config.loop_min_overlap), key=lambda k: -shares[k])
             for old in ranked[: self.config.loop_edges]:
-                pair = self.flow.pair(self.keyframes[old].flow_image, self.keyframes[new].flow_image,
-                                      self._predicted_flow(old, new), self._predicted_flow(new, old))
-                self._store_pair(self.keyframes[old].frame_id, self.keyframes[new].frame_id, pair)
+                self._store_seeded_pair(old, new)
+
+    def _store_seeded_pair(self, old: int, new: int) -> None:
+        """Edges both ways between keyframes ``old`` and ``new`` (indices into ``self.keyframes``)
+        from DIS refined from the flow the current estimates predict."""
+        a, b = self.keyframes[old], self.keyframes[new]
+        pair = self.flow.pair(a.flow_image, b.flow_image, self._predicted_flow(old, new), self._predicted_flow(new, old))
+        self._store_pair(a.frame_id, b.frame_id, pair)
 
     def _add_keyframe(self, keyframe: _BAKeyframe) -> None:
         """Append a keyframe (flow edges, motion-only pose, propagated depth); drop the oldest beyond
@@ -485,9 +491,7 @@ class DenseBATracker:
             new -= 1
         nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
         for old in range(nearest, max(nearest - self.config.seeded_neighbors, -1), -1):
-            pair = self.flow.pair(self.keyframes[old].flow_image, keyframe.flow_image,
-                                  self._predicted_flow(old, new), self._predicted_flow(new, old))
-            self._store_pair(self.keyframes[old].frame_id, keyframe.frame_id, pair)
+            self._store_seeded_pair(old, new)
 
     # ------------------------------------------------------------------ BA and packets
     def _adjust(self, iterations: int, frame_index: int) -> KeyframePacket:
@@ -541,8 +545,9 @@ class DenseBATracker:
         h, w = depth.shape[1:]
         filled = []
         for kf, z, var in zip(self.keyframes, depth.double().cpu().numpy(), variance.double().cpu().numpy()):
-            grey = cv2.resize(cv2.cvtColor(kf.image.numpy(), cv2.COLOR_RGB2GRAY), (w, h), interpolation=cv2.INTER_AREA)
-            rho, var_rho = fill_inverse_depth(1.0 / z, var / z**4, grey, self.config.fill_smoothness)
+            if kf.grey is None:  # once per keyframe, not at every packet it is in
+                kf.grey = cv2.resize(cv2.cvtColor(kf.image.numpy(), cv2.COLOR_RGB2GRAY), (w, h), interpolation=cv2.INTER_AREA)
+            rho, var_rho = fill_inverse_depth(1.0 / z, var / z**4, kf.grey, self.config.fill_smoothness)
             filled.append((1.0 / rho, var_rho / rho**4))
         z, var = (torch.from_numpy(np.stack(parts)).to(depth) for parts in zip(*filled))
         return z, var

@@ -411,7 +411,7 @@ def test_fill_converts_depths_to_inverse_depths_and_back(short_sequence):
 
     intrinsics, _ = short_sequence
     tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(fill_smoothness=1e-6), intrinsics=intrinsics)
-    tracker.keyframes = [types.SimpleNamespace(image=torch.full((8, 72, 3), 0.5))]
+    tracker.keyframes = [types.SimpleNamespace(image=torch.full((8, 72, 3), 0.5), grey=None)]
     depth = torch.ones(1, 1, 9)
     depth[0, 0, 4:] = 2.0
     variance = torch.full((1, 1, 9), torch.inf)

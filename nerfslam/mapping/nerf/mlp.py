@@ -6,10 +6,10 @@ out-of-place ReLU, 4x slower than in place, and 17 ms in its backward, against ~
 plus dtype copies of activations and gradients.  :class:`ReluMLP` keeps the layers'
 parameters as an ``nn.Sequential`` (so that checkpoints and optimisers see ordinary ``Linear``
 modules), but runs them through :class:`_ReluMLPFunction`: weights cast once per call, rows in
-cache-sized chunks through all layers, forward and backward.  On CPU each
-layer is oneDNN's linear with the bias and ReLU fused into the product (the op torch.compile emits;
-:func:`linear`): ``addmm`` first copies the broadcast bias into its output, and ReLU then passes
-over it again (7.8 against 10.7 ms for a (196608, 64) x (64, 64) bf16 layer, one thread).
+cache-sized chunks through all layers, forward and backward.  On CPU each layer is oneDNN's linear
+with the bias and ReLU fused into the product (the op torch.compile emits; :func:`linear`):
+``addmm`` first copies the broadcast bias into its output, and ReLU then passes over it again (7.8
+against 10.7 ms for a (196608, 64) x (64, 64) bf16 layer, one thread).
 """
 
 from __future__ import annotations
@@ -86,6 +86,11 @@ def _weight_gradient(grad: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
     return grad.t() @ inputs if grad.shape[1] <= inputs.shape[1] else (inputs.t() @ grad).t()
 
 
+def _cast(params: list[torch.Tensor] | tuple[torch.Tensor, ...], dtype: torch.dtype) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """``(W_0, b_0, W_1, b_1, ...)`` -> the weights and the biases, in ``dtype``."""
+    return [w.to(dtype) for w in params[0::2]], [b.to(dtype) for b in params[1::2]]
+
+
 def _chunked_forward(
     x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor], keep: bool
 ) -> tuple[torch.Tensor, list[list[torch.Tensor]]]:
@@ -113,8 +118,7 @@ class _ReluMLPFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, dtype: torch.dtype, *params: torch.Tensor) -> torch.Tensor:
-        weights = [w.to(dtype) for w in params[0::2]]
-        biases = [b.to(dtype) for b in params[1::2]]
+        weights, biases = _cast(params, dtype)
         ctx.x_dtype = x.dtype
         x = x.to(dtype)
         out, ctx.hidden = _chunked_forward(x, weights, biases, keep=True)
@@ -171,5 +175,4 @@ class ReluMLP(nn.Sequential):
         if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in params)):
             return _ReluMLPFunction.apply(x, self.dtype, *params)
         # Without gradients (renders, density snapshots) nothing is kept for a backward.
-        weights, biases = [p.to(self.dtype) for p in params[0::2]], [p.to(self.dtype) for p in params[1::2]]
-        return _chunked_forward(x.to(self.dtype), weights, biases, keep=False)[0]
+        return _chunked_forward(x.to(self.dtype), *_cast(params, self.dtype), keep=False)[0]
