@@ -91,7 +91,7 @@ class DenseBAConfig(ComponentConfig):
     (diorama 0.66 -> 0.73, library 0.29 -> 0.35); the TUM clip's got worse (median 36.7 -> 44.7
     cm), and the tracker made 26-34 % fewer frames/s (diorama 17.9 -> 13.2).  The default stays 0
     until the committed results are regenerated with it."""
-    global_ba: bool = False
+    global_ba: bool = True
     """At the end of the sequence, one BA over every keyframe (those that left the window are kept,
     with their depths and edges) and over loop edges between keyframes that never shared a window
     (``loop_edges``); the last packet then holds every keyframe.  The window BA alone never relates
@@ -99,9 +99,8 @@ class DenseBAConfig(ComponentConfig):
     thread): ATE lower on all 10 benchmark scenes and the TUM clip (library 5.81 -> 1.54, gallery
     5.83 -> 3.91, office 2.44 -> 0.97, attic 3.27 -> 1.85 cm; TUM 0.67 -> 0.60), mean depth error
     lower on all 11 (library 33.1 -> 16.5, workshop 16.1 -> 10.3 cm); the end costs about as much
-    as the tracking before it (frames / total time: diorama 15.3 -> 9.5, library 11.5 -> 6.5).  The
-    default stays off until the committed results are regenerated with it (every tracked run
-    changes)."""
+    as the tracking before it (frames / total time: diorama 15.3 -> 9.5, library 11.5 -> 6.5).  Off,
+    the tracker is what the runs before it computed (``online``, ``online_tum`` pin that)."""
     loop_edges: int = 2
     """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
     this many keyframes at least ``window`` before it that see the same surfaces: at least

@@ -74,14 +74,15 @@ def test_slug_is_filesystem_safe():
 @pytest.mark.parametrize("key, value", [("seeded_neighbors", 1), ("fill_smoothness", 10.0), ("global_ba", True)])
 def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, value):
     """tracker.seeded_neighbors, fill_smoothness and global_ba came after finished runs: at 0 (what they
-    computed) a config keeps the hash it had without the key; any other value is a new run.  (The
-    committed results' hashes, checked in test_reproduce.py, pin the first half against real runs.)"""
+    computed; conf/online.yaml pins global_ba there) a config keeps the hash it had without the key;
+    any other value is a new run.  (The committed results' hashes, checked in test_reproduce.py, pin
+    the first half against real runs.)"""
     from nerfslam.config.sweep import config_hash
 
-    experiment = load_experiment(REPO / "conf" / "ablation_depth.yaml")
+    experiment = load_experiment(REPO / "conf" / "online.yaml")
     base = experiment.runs[0].config
     assert getattr(base.tracker, key) == 0
     changed = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **{key: value}))
     assert config_hash(changed) != config_hash(base)
-    committed = json.loads((REPO / "results" / "ablation_depth" / "runs" / experiment.runs[0].run_id / "results.json").read_text())
+    committed = json.loads((REPO / "results" / "online" / "runs" / experiment.runs[0].run_id / "results.json").read_text())
     assert committed["config_hash"] == config_hash(base)

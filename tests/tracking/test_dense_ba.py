@@ -200,9 +200,11 @@ def test_tracker_packets_are_finite_and_shaped(short_sequence, tracked):
     intrinsics, frames = short_sequence
     tracker, packets, final = tracked
     assert len(packets) >= 3 and final is not None
+    # The window packets hold 2..window keyframes; the last (global BA, the default) holds every one.
+    assert torch.equal(final.frame_ids, torch.unique(torch.cat([p.frame_ids for p in packets])))
     for packet in packets + [final]:
         k = len(packet)
-        assert 2 <= k <= 4
+        assert 2 <= k <= 4 or packet is final
         assert packet.images.shape == (k, intrinsics.height, intrinsics.width, 3)
         assert packet.depths.shape == packet.depth_variances.shape == (k, intrinsics.height, intrinsics.width)
         for tensor in (packet.poses, packet.pose_covariances, packet.depths, packet.depth_variances):
@@ -332,7 +334,8 @@ def test_predicted_flow_is_the_projection_of_the_depths():
 @pytest.mark.parametrize("neighbors, seeded", [(1, 1), (1, 2), (2, 1)])
 def test_window_keyframes_are_linked_to_neighbors_and_seeded_neighbors(short_sequence, neighbors, seeded):
     """Every window keyframe has edges, both ways, to exactly its ``neighbors + seeded_neighbors``
-    predecessors in the window (fewer at the window's start), and no others."""
+    predecessors in the window (fewer at the window's start), and no others in the window (the
+    global BA keeps those to keyframes that left it)."""
     intrinsics, frames = short_sequence
     config = lookup("tracker", "dense_ba").config_cls(window=5, neighbors=neighbors, seeded_neighbors=seeded)
     tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
@@ -341,7 +344,8 @@ def test_window_keyframes_are_linked_to_neighbors_and_seeded_neighbors(short_seq
     ids = [kf.frame_id for kf in tracker.keyframes]
     assert len(ids) == 5
     expected = {(ids[a], ids[b]) for b in range(5) for a in range(max(0, b - neighbors - seeded), b)}
-    assert set(tracker.edges) == expected | {(b, a) for a, b in expected}
+    in_window = {(a, b) for a, b in tracker.edges if a in ids and b in ids}
+    assert in_window == expected | {(b, a) for a, b in expected}
 
 
 def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
