@@ -41,9 +41,18 @@ def nerfslam_exp(*args, **kwargs):
                           timeout=300, **kwargs)
 
 
+def _default_sigint():
+    """A sweep started from a terminal: SIGINT at its default.  An ignored SIGINT is inherited
+    through exec, and CPython installs its KeyboardInterrupt handler only over the default, so a
+    test process that ignores it (a browser driver an earlier test started can leave it so) would
+    start a sweep deaf to Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_sweep(*args):
     return subprocess.Popen([sys.executable, "-m", "nerfslam.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_default_sigint)
 
 
 def wait_for(path, timeout_s=120.0):
