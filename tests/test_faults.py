@@ -44,8 +44,8 @@ def nerfslam_exp(*args, **kwargs):
 def _default_sigint():
     """A sweep started from a terminal: SIGINT at its default.  An ignored SIGINT is inherited
     through exec, and CPython installs its KeyboardInterrupt handler only over the default, so a
-    test process that ignores it (a browser driver an earlier test started can leave it so) would
-    start a sweep deaf to Ctrl-C."""
+    test process that ignores it (as this suite's process did in CI) would start a sweep deaf to
+    Ctrl-C."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
