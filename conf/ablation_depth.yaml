@@ -7,7 +7,7 @@ inherit_from: base.yaml
 name: ablation_depth
 description: NeRF mapping without depth, with raw depth and with covariance-weighted depth from dense BA (paper Fig. 7)
 dataset: {name: synthetic, scene: diorama, frames: 200, width: 320, height: 240}
-tracker: {name: dense_ba, global_ba: false}   # the committed runs predate the global BA (tracker.global_ba); pinned until they are regenerated
+tracker: {name: dense_ba}
 covariance: {name: marginal}
 mapper: {name: nerf, depth_guided: false, refine_poses: false}
 trainer: {max_steps: 100000, max_time_s: 120, mode: offline, eval_every_s: 20, eval_every_steps: 0}

@@ -19,4 +19,4 @@ sweep:
     gt pose + no depth: {tracker.poses: gt, tracker.depth: none, mapper.depth_loss: none}
     noisy pose + no depth: {tracker.poses: noisy, tracker.depth: none, mapper.depth_loss: none, mapper.refine_poses: true}
     noisy pose + gt depth: {tracker.poses: noisy, tracker.depth: gt, mapper.refine_poses: true}
-    ours: {tracker.name: dense_ba, covariance.name: marginal, mapper.refine_poses: true, tracker.global_ba: false}   # global_ba pinned off: the committed run predates it
+    ours: {tracker.name: dense_ba, covariance.name: marginal, mapper.refine_poses: true}

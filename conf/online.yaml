@@ -6,7 +6,6 @@
 inherit_from: slam.yaml
 name: online
 description: Offline against concurrent tracking and mapping (dense BA + NeRF, weighted depth)
-tracker: {global_ba: false}   # the committed runs predate the global BA (tracker.global_ba); pinned until they are regenerated
 sweep:
   variants:
     offline: {trainer.mode: offline, mapper.bounds_padding: 0.05}   # the box from every keyframe, as in the offline tables

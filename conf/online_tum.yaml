@@ -6,7 +6,6 @@ inherit_from: slam.yaml
 name: online_tum
 description: Offline, concurrent and real-time concurrent runs on TUM fr3 teddy (dense BA + NeRF, weighted depth)
 dataset: {name: tum, path: ../shared/data/tum_fr3_teddy, width: 320, height: 240}
-tracker: {global_ba: false}   # the committed runs predate the global BA (tracker.global_ba); pinned until they are regenerated
 sweep:
   variants:
     offline: {trainer.mode: offline, mapper.bounds_padding: 0.05}   # the box from every keyframe, as in the offline tables

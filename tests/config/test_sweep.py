@@ -1,7 +1,6 @@
 """Sweep expansion: variants x grid, run ids, labels, differences."""
 
 import dataclasses
-import json
 import textwrap
 from pathlib import Path
 
@@ -71,18 +70,21 @@ def test_slug_is_filesystem_safe():
     assert "/" not in slug("../../etc")
 
 
+ONLINE_DIORAMA_HASH_BEFORE_GLOBAL_BA = "80ce84bf28603df5"
+"""config_hash of conf/online.yaml's offline diorama run as committed before tracker.global_ba existed
+(results/online at c4653ac, regenerated since with the global BA on)."""
+
+
 @pytest.mark.parametrize("key, value", [("seeded_neighbors", 1), ("fill_smoothness", 10.0), ("global_ba", True)])
 def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, value):
-    """tracker.seeded_neighbors, fill_smoothness and global_ba came after finished runs: at 0 (what they
-    computed; conf/online.yaml pins global_ba there) a config keeps the hash it had without the key;
-    any other value is a new run.  (The committed results' hashes, checked in test_reproduce.py, pin
-    the first half against real runs.)"""
+    """tracker.seeded_neighbors, fill_smoothness and global_ba came after finished runs: at the value
+    that computes what those runs did (0, 0.0, False) a config keeps the hash it had without the key,
+    pinned here by a hash recorded by a real run; any other value is a new run."""
     from nerfslam.config.sweep import config_hash
 
-    experiment = load_experiment(REPO / "conf" / "online.yaml")
-    base = experiment.runs[0].config
+    experiment = load_experiment(REPO / "conf" / "online.yaml", ["tracker.global_ba=false"])
+    base = next(r for r in experiment.runs if r.run_id == "offline__scene-diorama").config
     assert getattr(base.tracker, key) == 0
     changed = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **{key: value}))
     assert config_hash(changed) != config_hash(base)
-    committed = json.loads((REPO / "results" / "online" / "runs" / experiment.runs[0].run_id / "results.json").read_text())
-    assert committed["config_hash"] == config_hash(base)
+    assert config_hash(base) == ONLINE_DIORAMA_HASH_BEFORE_GLOBAL_BA
