@@ -30,6 +30,11 @@ tracker:
   window: 8
   fixed_keyframes: 4
   neighbors: 2
+  seeded_neighbors: 0
+  fill_smoothness: 0.0
+  global_ba: true
+  loop_edges: 2
+  loop_min_overlap: 0.5
   keyframe_flow_px: 2.5
   iterations: 4
   motion_iterations: 3
