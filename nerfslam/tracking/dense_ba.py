@@ -100,8 +100,8 @@ class DenseBAConfig(ComponentConfig):
     5.83 -> 3.91, office 2.44 -> 0.97, attic 3.27 -> 1.85 cm; TUM 0.67 -> 0.60), mean depth error
     lower on all 11 (library 33.1 -> 16.5, workshop 16.1 -> 10.3 cm); the end costs about as much
     as the tracking before it (frames / total time: diorama 15.3 -> 9.5, library 11.5 -> 6.5).  Off,
-    the tracker is what the runs before it computed: the experiment configs whose committed runs
-    predate it pin it off until they are regenerated."""
+    the tracker is what the runs before it computed, and their hashes still match (the key is
+    hashed only when on)."""
     loop_edges: int = 2
     """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
     this many keyframes at least ``window`` before it that see the same surfaces: at least
