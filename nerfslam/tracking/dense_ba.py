@@ -7,7 +7,9 @@ not, the baseline is too small for the flow to tell translation from rotation, a
 can mirror the whole trajectory), with the scale set so that the first keyframe's median depth is 1
 (a pixel whose flow informs its depth less than the BA's depth prior starts at that median); each later
 keyframe starts at the previous keyframe's pose, refined by motion-only BA against the window's
-depths, with its depths propagated from the previous keyframe through the flow.  Then the window
+depths, with its depths propagated from the previous keyframe through the flow.  A candidate whose
+flow from the newest keyframe mostly fails the forward-backward check is not added: tracking is
+lost until a frame matches that keyframe again (``lost_min_consistent``).  Then the window
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors,
 and to ``seeded_neighbors`` before those by flow that DIS refines from the flow the current poses and
 depths predict) is bundle-adjusted with its oldest ``fixed_keyframes`` poses fixed (while the window is short,
@@ -36,6 +38,7 @@ operations: on a busy machine, run with ``torch.set_num_threads(1)`` (run config
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import cv2
 import numpy as np
@@ -50,6 +53,8 @@ from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust,
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.depth_fill import fill_inverse_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -128,6 +133,15 @@ class DenseBAConfig(ComponentConfig):
     """... and so does a frame where fewer than this share of the pixels' flow from the first
     keyframe passes the forward-backward check (DIS loses track over large displacements, and then
     returns short, wrong vectors that ``init_max_flow_px`` does not catch)."""
+    lost_min_consistent: float = 0.5
+    """Once tracking, a keyframe candidate whose flow from the newest keyframe passes the
+    forward-backward check on fewer than this share of the pixels is not added: DIS has lost track
+    (a cut, a blurred or covered view, a jump), and a keyframe on its flow would pull the window's
+    poses and depths into garbage.  Tracking is lost until a later frame's flow from the same
+    keyframe passes again (the camera is back where the map is); lost frames add nothing and are
+    logged.  Measured on the ten benchmark scenes and the TUM clip, a keyframe's flow from its
+    newest neighbour passed on 0.74 of the pixels at least (attic; medians 0.91-0.97), so the check
+    never fired there; 0 turns it off."""
     init_top_fraction: float = 0.3
     """The essential matrix is estimated from this fraction of pixels with the most confident flow."""
     init_subsets: int = 4
@@ -152,11 +166,12 @@ class DenseBAConfig(ComponentConfig):
                         ("loop_edges", self.loop_edges >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
-                        ("init_min_consistent", 0 <= self.init_min_consistent <= 1)):
+                        ("init_min_consistent", 0 <= self.init_min_consistent <= 1),
+                        ("lost_min_consistent", 0 <= self.lost_min_consistent <= 1)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
                                   "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], neighbors >= 1, init_subsets >= 0, "
-                                  "init_max_disagreement_deg in (0, 180], init_min_consistent in [0, 1])")
+                                  "init_max_disagreement_deg in (0, 180], init_min_consistent and lost_min_consistent in [0, 1])")
 
 
 @dataclasses.dataclass
@@ -211,6 +226,7 @@ class DenseBATracker:
         self.edges: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
         self.initialized = False
         self._fresh = False  # the newest keyframe has not been through a window BA yet
+        self._lost_since: int | None = None  # the first lost frame while tracking is lost
         self._history: dict[int, torch.Tensor] = {}
         # With global_ba: keyframes that left the window, their last poses (4, 4) and inverse depths (n,).
         self._retired: list[tuple[_BAKeyframe, torch.Tensor, torch.Tensor]] = []
@@ -236,7 +252,8 @@ class DenseBATracker:
             return None
         if not self.initialized:
             return self._initialize(keyframe, motion)
-        self._add_keyframe(keyframe)
+        if not self._add_keyframe(keyframe):
+            return None
         return self._adjust(self.config.iterations, frame.index)
 
     def finish(self) -> KeyframePacket | None:
@@ -458,12 +475,17 @@ class DenseBATracker:
         pair = self.flow.pair(a.flow_image, b.flow_image, self._predicted_flow(old, new), self._predicted_flow(new, old))
         self._store_pair(a.frame_id, b.frame_id, pair)
 
-    def _add_keyframe(self, keyframe: _BAKeyframe) -> None:
-        """Append a keyframe (flow edges, motion-only pose, propagated depth); drop the oldest beyond
-        the window."""
+    def _add_keyframe(self, keyframe: _BAKeyframe) -> bool:
+        """Append a keyframe (flow edges, motion-only pose, propagated depth) and drop the oldest
+        beyond the window; False, with nothing changed, while tracking is lost (see
+        ``lost_min_consistent``)."""
         previous = self.keyframes[-self.config.neighbors :]
-        for other in previous:
+        newest = self.flow.pair(previous[-1].flow_image, keyframe.flow_image)
+        if not self._on_track(newest, previous[-1].frame_id, keyframe.frame_id):
+            return False
+        for other in previous[:-1]:
             self._store_pair(other.frame_id, keyframe.frame_id, self.flow.pair(other.flow_image, keyframe.flow_image))
+        self._store_pair(previous[-1].frame_id, keyframe.frame_id, newest)
         self.keyframes.append(keyframe)
         self.poses = torch.cat([self.poses, self.poses[-1:]])
         self.inv_depth = torch.cat([self.inv_depth, self.inv_depth[-1:]])
@@ -492,6 +514,25 @@ class DenseBATracker:
         nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
         for old in range(nearest, max(nearest - self.config.seeded_neighbors, -1), -1):
             self._store_seeded_pair(old, new)
+        return True
+
+    def _on_track(self, pair: FlowPair, keyframe_id: int, frame_id: int) -> bool:
+        """Whether the flow ``pair`` from the newest keyframe to a keyframe candidate passes its
+        forward-backward check on ``lost_min_consistent`` of the pixels; logs where tracking is
+        lost and where it recovers."""
+        consistent = float((pair.conf_ab > 0).mean())
+        on_track = consistent >= self.config.lost_min_consistent
+        if not on_track and self._lost_since is None:
+            self._lost_since = frame_id
+            log.warning("tracking lost at frame %d: the flow from keyframe %d passes its forward-backward check "
+                        "on %.0f %% of the pixels (tracker.lost_min_consistent: %.0f %%); later frames are matched "
+                        "against that keyframe until one passes", frame_id, keyframe_id, 100 * consistent,
+                        100 * self.config.lost_min_consistent)
+        elif on_track and self._lost_since is not None:
+            log.warning("tracking recovered at frame %d (lost since frame %d; those frames add no keyframe)",
+                        frame_id, self._lost_since)
+            self._lost_since = None
+        return on_track
 
     # ------------------------------------------------------------------ BA and packets
     def _adjust(self, iterations: int, frame_index: int) -> KeyframePacket:

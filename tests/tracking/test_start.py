@@ -1,6 +1,6 @@
 """The dense tracker's two-view start on motions that mislead an essential matrix: it waits for a
 translation the flow determines, and the trajectory it then tracks is not mirrored (translation
-against rotation) or garbage."""
+against rotation) or garbage; and what it does when the view stalls or cuts away mid-sequence."""
 
 import dataclasses
 from pathlib import Path
@@ -65,6 +65,18 @@ def test_forward_then_backward_motion_is_not_mirrored():
     assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
 
 
+@pytest.mark.parametrize("turn", [1.0, -1.0])
+def test_a_sideways_pan_is_not_mirrored(turn):
+    """Turning about the vertical while sliding sideways, either way round: the rotation and the
+    translation make similar flow (the bas-relief ambiguity), which a start can split the wrong way."""
+    poses = [camera([0.0, -0.25 + turn * 0.02 * k, 0.0], [-0.3 + 0.025 * k, 0.02 * np.sin(k / 4), 0.0]) for k in range(30)]
+    intrinsics, frames = planes_frames(poses, 320, 240)  # on a 40 x 30 BA grid one way never starts
+    tracker, first = track(intrinsics, frames)
+    assert first is not None
+    worst_deg, ate, length = mirror_and_ate(tracker, np.stack(poses))
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+
+
 def test_a_frozen_camera_in_the_middle_adds_no_keyframe_and_keeps_the_track():
     """Ten copies of one frame in the middle (a stalled camera or a repeated image)."""
     poses = [camera([0.0, 0.01 * k, 0.0], [-0.5 + 0.04 * k, 0.1 * np.sin(k / 5), 0.01 * k]) for k in range(26)]
@@ -77,6 +89,30 @@ def test_a_frozen_camera_in_the_middle_adds_no_keyframe_and_keeps_the_track():
     assert not any(13 <= i < 23 for i in ids.tolist())
     worst_deg, ate, length = mirror_and_ate(tracker, gt)
     assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+
+
+def test_a_cut_in_the_middle_loses_tracking_adds_no_keyframe_and_tracking_recovers(caplog):
+    """Six frames of a view far from the path in the middle (a cut, a jump): the flow from the
+    newest keyframe to one of them is a keyframe's worth of motion but fails its forward-backward
+    check, so tracking is lost, they add no keyframe, and tracking picks up again when the view
+    returns.  With the check off, that frame becomes a keyframe and the trajectory is garbage."""
+    poses = [camera([0.0, 0.01 * k, 0.0], [-0.5 + 0.04 * k, 0.1 * np.sin(k / 5), 0.01 * k]) for k in range(26)]
+    intrinsics, frames = planes_frames(poses)
+    _, cut = planes_frames([camera([0.0, 0.72 + 0.01 * i, 0.0], [0.28 + 0.04 * i, 0.0, 0.12]) for i in range(6)])
+    frames = frames[:13] + [dataclasses.replace(f, index=13 + i) for i, f in enumerate(cut)] + \
+        [dataclasses.replace(f, index=f.index + 6) for f in frames[13:]]
+    gt = np.stack([f.c2w for f in frames])
+    with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
+        tracker, _ = track(intrinsics, frames)
+    ids = tracker.trajectory()[0].tolist()
+    assert not any(13 <= i < 19 for i in ids) and max(ids) >= 25
+    assert "tracking lost at frame 1" in caplog.text and "tracking recovered at frame" in caplog.text
+    worst_deg, ate, length = mirror_and_ate(tracker, gt)
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+    unchecked, _ = track(intrinsics, frames, lost_min_consistent=0.0)
+    worst_deg, ate, length = mirror_and_ate(unchecked, gt)
+    assert any(13 <= i < 19 for i in unchecked.trajectory()[0].tolist())
+    assert worst_deg > MIRRORED_DEG or ate > 0.03 * length
 
 
 @pytest.mark.skipif(not TUM_CLIP.is_dir(), reason="the TUM fr3/teddy clip is not in ../shared/data")
