@@ -6,6 +6,11 @@ per call (offline and interleaved modes); :class:`ThreadFeed` runs it in a threa
 queues what it yields, so that the tracker never waits for the mapper (concurrent mode).  Either way
 the loop receives the events in order, in its own thread, so that the mapper and the callbacks are
 only ever touched from there.
+
+A thread and not a process, measured: the dense BA tracker (diorama, 100 frames, one thread each)
+made 10.0 frames/s beside a mapper looping in a thread of this process, 8.1-9.8 beside one in a
+process of its own, and 11.0 alone; the interpreter lock costs nothing that a process would win back,
+and the slowdown is the other core's load (#18's closing note).
 """
 
 from __future__ import annotations
