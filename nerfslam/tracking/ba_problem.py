@@ -117,7 +117,7 @@ def _residuals(edges: Edges, proj: Projection, huber: float) -> tuple[torch.Tens
     """Flow residuals ``target - uv`` ``(E, 2, n)`` (0 where a target has no weight), their IRLS
     weights ``(E, n)`` (confidence times Huber; 0 behind the camera) and robust costs ``(E, n)``."""
     observed = edges.weights > 0
-    residual = torch.where(observed[:, None, :], edges.targets.to(proj.uv.dtype).transpose(1, 2) - proj.uv, 0.0)
+    residual = (edges.targets.to(proj.uv.dtype).transpose(1, 2) - proj.uv).masked_fill_(~observed[:, None, :], 0.0)
     norm = residual.norm(dim=1)
     inlier = norm <= huber
     huber_w = torch.where(inlier, torch.ones_like(norm), huber / norm.clamp_min(1e-12))
@@ -228,7 +228,7 @@ def linearize(
     H_edge = B @ (wJ_u @ J_u.transpose(1, 2) + wJ_v @ J_v.transpose(1, 2)).to(acc) @ B.transpose(1, 2)  # (E, 6, 6)
     g_edge = B @ (wJ_u @ r_u[:, :, None] + wJ_v @ r_v[:, :, None]).to(acc)  # (E, 6, 1)
     wJd_u, wJd_v = w * Jd_u, w * Jd_v
-    E_edge = (B.to(dtype) @ (J_u * wJd_u[:, None, :] + J_v * wJd_v[:, None, :])).transpose(1, 2)  # (E, n, 6)
+    E_edge = B.to(dtype) @ (J_u * wJd_u[:, None, :] + J_v * wJd_v[:, None, :])  # (E, 6, n)
 
     p = torch.zeros(K, n, dtype=dtype, device=device).index_add_(0, edges.ii, wJd_u * Jd_u + wJd_v * Jd_v)
     informed = int((p > 0).sum())
@@ -238,7 +238,8 @@ def linearize(
     free = free_index(gauge.fixed.to(device))
     N = int((free >= 0).sum())
     redundancy = 2 * int((proj.valid & (edges.weights > 0)).sum()) - informed - 6 * N
-    factor = float((w.to(acc) * (residual.to(acc) ** 2).sum(1)).sum()) / redundancy if redundancy > 0 else 1.0
+    squared = r_u.to(acc).square_().add_(r_v.to(acc).square_())  # float64 from the two planes, no (E, 2, n) copies
+    factor = float(squared.mul_(w.to(acc)).sum()) / redundancy if redundancy > 0 else 1.0
     fi, fj = free[edges.ii], free[edges.jj]
     C4 = torch.zeros(N, N, 6, 6, dtype=acc, device=device)
     g_pose = torch.zeros(N, 6, dtype=acc, device=device)
@@ -253,13 +254,12 @@ def linearize(
     depth_kf, pose_kf = edges.ii.repeat(2), torch.cat([fi, fj])
     keep = pose_kf >= 0
     keys, inverse = torch.unique(depth_kf[keep] * max(N, 1) + pose_kf[keep], return_inverse=True)
-    block_of = torch.full((2 * num_edges,), -1, dtype=torch.int64, device=device)
+    # Edges of a fixed pose add into one spare block, dropped after: no gathered copies of E_edge.
+    block_of = torch.full((2 * num_edges,), keys.numel(), dtype=torch.int64, device=device)
     block_of[keep] = inverse
-    blocks = torch.zeros(keys.numel(), n, 6, dtype=dtype, device=device)
-    for half, sign in ((block_of[:num_edges], 1.0), (block_of[num_edges:], -1.0)):
-        use = half >= 0
-        blocks.index_add_(0, half[use], sign * E_edge[use])
-    blocks = blocks.to(acc)
+    blocks = torch.zeros(keys.numel() + 1, 6, n, dtype=dtype, device=device)
+    blocks.index_add_(0, block_of[:num_edges], E_edge).index_add_(0, block_of[num_edges:], E_edge, alpha=-1.0)
+    blocks = blocks[:-1].to(acc).transpose(1, 2).contiguous()  # (blocks, n, 6)
 
     C = C4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     g_pose = g_pose.flatten()
