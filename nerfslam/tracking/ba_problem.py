@@ -167,6 +167,16 @@ def free_index(fixed: torch.Tensor) -> torch.Tensor:
     return torch.where(fixed, torch.full_like(idx, -1), idx)
 
 
+def _scaled_rows(scale: torch.Tensor, rows: list[torch.Tensor | None]) -> torch.Tensor:
+    """``(E, len(rows), n)``: each ``(E, n)`` row times ``scale (E, n)``, written in place (no stacked
+    copy); None is a zero row."""
+    out = torch.zeros(scale.shape[0], len(rows), scale.shape[1], dtype=scale.dtype, device=scale.device)
+    for k, row in enumerate(rows):
+        if row is not None:
+            torch.mul(scale, row, out=out[:, k])
+    return out
+
+
 def linearize(
     poses: torch.Tensor,
     inv_depth: torch.Tensor,
@@ -214,9 +224,8 @@ def linearize(
     xz, yz = x * inv_z, y * inv_z
     a_u, a_v = intr.fx * inv_z, intr.fy * inv_z
     Px, Py, Pz = (proj.q + rho[:, None, :] * (Rj.transpose(1, 2) @ poses[edges.jj, :3, 3:].to(dtype))).unbind(1)
-    zero = torch.zeros_like(rho)
-    J_u = a_u[:, None, :] * torch.stack([-Py * xz, Pz + Px * xz, -Py, rho, zero, -rho * xz], dim=1)  # (E, 6, n)
-    J_v = a_v[:, None, :] * torch.stack([-(Pz + Py * yz), Px * yz, Px, zero, rho, -rho * yz], dim=1)
+    J_u = _scaled_rows(a_u, [-Py * xz, Pz + Px * xz, -Py, rho, None, -rho * xz])  # (E, 6, n)
+    J_v = _scaled_rows(a_v, [-(Pz + Py * yz), Px * yz, Px, None, rho, -rho * yz])
     b = proj.dq_drho
     Jd_u = a_u * (b[:, 0, None] - xz * b[:, 2, None])  # (E, n)
     Jd_v = a_v * (b[:, 1, None] - yz * b[:, 2, None])
@@ -259,7 +268,7 @@ def linearize(
     block_of[keep] = inverse
     blocks = torch.zeros(keys.numel() + 1, 6, n, dtype=dtype, device=device)
     blocks.index_add_(0, block_of[:num_edges], E_edge).index_add_(0, block_of[num_edges:], E_edge, alpha=-1.0)
-    blocks = blocks[:-1].to(acc).transpose(1, 2).contiguous()  # (blocks, n, 6)
+    blocks = torch.empty(keys.numel(), n, 6, dtype=acc, device=device).copy_(blocks[:-1].transpose(1, 2))  # one copy
 
     C = C4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     g_pose = g_pose.flatten()
