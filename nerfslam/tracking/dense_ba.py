@@ -325,7 +325,7 @@ class DenseBATracker:
             b_from_a = se3_inverse(self._known_pose(keyframe.frame_id)) @ self._known_pose(first.frame_id)
             pose = b_from_a[:3, :3].cpu().numpy(), b_from_a[:3, 3].cpu().numpy()
         if pose is None:
-            if motion > self.config.init_max_flow_px or (pair.conf_ab > 0).mean() < self.config.init_min_consistent:
+            if motion > self.config.init_max_flow_px or pair.consistent_share() < self.config.init_min_consistent:
                 self.keyframes[0] = keyframe
             return None
         R, t = pose
@@ -520,7 +520,7 @@ class DenseBATracker:
         """Whether the flow ``pair`` from the newest keyframe to a keyframe candidate passes its
         forward-backward check on ``lost_min_consistent`` of the pixels; logs where tracking is
         lost and where it recovers."""
-        consistent = float((pair.conf_ab > 0).mean())
+        consistent = pair.consistent_share()
         on_track = consistent >= self.config.lost_min_consistent
         if not on_track and self._lost_since is None:
             self._lost_since = frame_id

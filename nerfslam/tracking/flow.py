@@ -81,6 +81,11 @@ class FlowPair:
     conf_ab: np.ndarray
     conf_ba: np.ndarray
 
+    def consistent_share(self) -> float:
+        """The share of ``a``'s pixels whose flow passes the forward-backward check (confidence
+        above 0): low where DIS has lost track."""
+        return float((self.conf_ab > 0).mean())
+
 
 class FlowEstimator(Protocol):
     """What the dense BA tracker needs from a flow frontend."""
