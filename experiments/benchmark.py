@@ -24,6 +24,7 @@ from typing import Callable
 import torch
 
 from nerfslam.config.schema import PROTOCOLS
+from nerfslam.engine.launchers import die_with_parent
 from nerfslam.engine.results import peak_rss_mb
 from nerfslam.mapping.nerf import hashgrid_fused
 from nerfslam.mapping.nerf.hashgrid import HashGrid
@@ -58,9 +59,10 @@ def first_call_memory(fn: Callable[[], object]) -> dict[str, float] | None:
 
 
 def in_fresh_process(fn: Callable, *args):
-    """``fn(*args)`` in a new interpreter (spawned: its peak RSS starts from nothing)."""
+    """``fn(*args)`` in a new interpreter (spawned: its peak RSS starts from nothing) that dies with
+    this one, so that a killed benchmark leaves nothing running to skew the next measurement."""
     context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context) as pool:
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=die_with_parent) as pool:
         return pool.submit(fn, *args).result()
 
 

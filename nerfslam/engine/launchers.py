@@ -35,9 +35,10 @@ class Outcome:
     message: str = ""
 
 
-def _die_with_parent() -> None:
-    """Linux: a run process is killed when the sweep process dies, so a killed sweep leaves no orphan
-    run still writing into a folder that the resumed sweep is about to redo."""
+def die_with_parent() -> None:
+    """Linux: this process is killed when the process that started it dies: a killed sweep leaves no
+    orphan run still writing into a folder that the resumed sweep is about to redo (and a killed
+    benchmark no child still loading the machine)."""
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
@@ -56,7 +57,7 @@ def share_of_cores(jobs: int) -> int:
 
 
 def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int) -> None:
-    _die_with_parent()
+    die_with_parent()
     set_threads(threads)
     try:
         run(spec, run_dir, index, count)
