@@ -170,9 +170,11 @@ def free_index(fixed: torch.Tensor) -> torch.Tensor:
 def _scaled_rows(scale: torch.Tensor, rows: list[torch.Tensor | None]) -> torch.Tensor:
     """``(E, len(rows), n)``: each ``(E, n)`` row times ``scale (E, n)``, written in place (no stacked
     copy); None is a zero row."""
-    out = torch.zeros(scale.shape[0], len(rows), scale.shape[1], dtype=scale.dtype, device=scale.device)
+    out = torch.empty(scale.shape[0], len(rows), scale.shape[1], dtype=scale.dtype, device=scale.device)
     for k, row in enumerate(rows):
-        if row is not None:
+        if row is None:
+            out[:, k].zero_()
+        else:
             torch.mul(scale, row, out=out[:, k])
     return out
 
