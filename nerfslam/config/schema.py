@@ -110,7 +110,8 @@ class LogConfig:
     snapshot_times_s: list[float] = dataclasses.field(default_factory=list)
     """Mapping times (seconds) at which ``snapshot_frames`` are rendered."""
     save_keyframes: bool = False
-    """Save the tracker's last packet (window images, depths, variances, poses) as ``keyframes.npz``."""
+    """Save the tracker's last packet (window images, depths, variances, poses) as ``keyframes.npz``,
+    and the map's render of its newest keyframe (what Fig. 1 shows) in ``renders/``."""
     save_mapper: bool = True
     """Let the mapper write its artefacts (mesh, checkpoint) into the run folder."""
     save_mesh: bool = False

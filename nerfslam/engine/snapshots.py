@@ -16,8 +16,11 @@ class Snapshots(Callback):
     """Renders ``frames`` from their ground-truth poses at each mapping time of ``times_s`` and at
     the end, as ``renders/<tag>_frame<i>.png`` (colour) and ``.npz`` (``rgb``, ``depth`` in metres),
     with ``tag`` ``t060s`` or ``final``; with ``save_keyframes``, writes the tracker's last packet as
-    ``keyframes.npz`` (:meth:`nerfslam.interfaces.KeyframePacket.to_npz`) and renders
-    each of its keyframes from the mapper's (refined) pose as ``renders/final_keyframe<i>.npz``.
+    ``keyframes.npz`` (:meth:`nerfslam.interfaces.KeyframePacket.to_npz`) and renders its newest
+    keyframe, the one Fig. 1 shows, from the mapper's (refined) pose as ``renders/final_keyframe<i>.npz``.
+    Only that one: rendering the whole window (a dense BA tracker's last packet holds every keyframe)
+    cost a 320x240 run ~54 full-image renders; without them ``conf/ablation_depth.yaml`` took 724 s
+    instead of 1118 s on a 2-core EPYC.
 
     Rendering happens between mapper steps, so it does not count as mapping time.
     """
@@ -56,9 +59,8 @@ class Snapshots(Callback):
             p.to_npz(state.run_dir / "keyframes.npz")
             (state.run_dir / "renders").mkdir(exist_ok=True)
             ids, poses = self.mapper.keyframe_poses()
-            pose_of = dict(zip(ids.tolist(), poses))
-            for index in p.frame_ids.tolist():
-                render = self.mapper.render(pose_of[index], p.intrinsics)
-                np.savez_compressed(state.run_dir / "renders" / f"final_keyframe{index:05d}.npz",
-                                    rgb=render.rgb.clamp(0, 1).cpu().numpy().astype(np.float16),
-                                    depth=render.depth.cpu().numpy())
+            newest = int(p.frame_ids[-1])
+            render = self.mapper.render(poses[ids.tolist().index(newest)], p.intrinsics)
+            np.savez_compressed(state.run_dir / "renders" / f"final_keyframe{newest:05d}.npz",
+                                rgb=render.rgb.clamp(0, 1).cpu().numpy().astype(np.float16),
+                                depth=render.depth.cpu().numpy())

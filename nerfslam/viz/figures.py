@@ -134,7 +134,8 @@ def overview_figure(run_dir: Path, out_stem: Path, frame: int | None = None,
     Args:
         run_dir: a run made with ``log.save_keyframes: true`` and a tracker that gives depth.
         out_stem: output path without suffix; writes ``<out_stem>.png``.
-        frame: the keyframe shown (sequence index); default the newest of the window.
+        frame: the keyframe shown (sequence index); default the newest of the window, the only one
+            whose render a run writes.
         max_sigma: keep points with predicted sigma at most this (map units).
         cloud_stride: back-project every n-th pixel per axis.
     """

@@ -122,7 +122,8 @@ def read_keyframe_render(run_dir: Path, frame_id: int) -> tuple[np.ndarray, np.n
     and ``depth (H, W)`` in map units (NaN where nothing was hit)."""
     path = Path(run_dir) / "renders" / f"final_keyframe{frame_id:05d}.npz"
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: not found; the run must be made with log.save_keyframes: true")
+        raise FileNotFoundError(f"{path}: not found; a run made with log.save_keyframes: true renders the "
+                                "newest keyframe of its last packet only")
     with np.load(path) as data:
         return data["rgb"].astype(np.float32), data["depth"].astype(np.float32)
 

@@ -151,7 +151,9 @@ def test_snapshots_render_chosen_frames_and_save_the_last_packet(experiment, tmp
     assert final["rgb"].shape == (12, 16, 3) and np.allclose(final["depth"], toy_components.WALL_Z)
     packet = np.load(run_dir / "keyframes.npz")
     assert packet["frame_ids"].tolist() == [0, 3, 6, 9] and packet["depths"].shape == (4, 12, 16)
-    keyframe = np.load(run_dir / "renders" / "final_keyframe00006.npz")
+    # The newest keyframe only (what Fig. 1 shows).
+    assert sorted(p.name for p in (run_dir / "renders").glob("final_keyframe*")) == ["final_keyframe00009.npz"]
+    keyframe = np.load(run_dir / "renders" / "final_keyframe00009.npz")
     assert keyframe["rgb"].shape == (12, 16, 3) and np.allclose(keyframe["depth"], toy_components.WALL_Z)
     with pytest.raises(ValueError, match="frame 99 is outside"):
         run(load_experiment(experiment, ["log.snapshot_frames=[99]"]).runs[0], tmp_path / "bad")
