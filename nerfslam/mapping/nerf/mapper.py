@@ -432,7 +432,9 @@ class NeRFMapper:
     def _density_and_features(self, points: torch.Tensor, skip_empty: bool) -> tuple[torch.Tensor, torch.Tensor]:
         """The field's density ``(N,)`` and features ``(N, G)`` at ``points (N, 3)``; with
         ``skip_empty`` and ``render_skip_alpha`` set, density 0 and features 0 in the cells the render
-        snapshot finds empty, without evaluating the field there."""
+        snapshot finds empty, without evaluating the field there, when that leaves fewer rows for the
+        MLPs (:func:`bucketed_rows`) than all of them: a foggy map's chunk, with a few empty samples
+        at most, is evaluated whole (compacting it made renders 8-17 % slower)."""
         c = self.config
         if not skip_empty or c.render_skip_alpha <= 0:
             return self.field.density_and_features(points)
@@ -446,10 +448,9 @@ class NeRFMapper:
             self._render_grid = (self.iteration, None if bool(occupied.all()) else occupied)
         if self._render_grid[1] is None:
             return self.field.density_and_features(points)
-        occupied = self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)]
-        if bool(occupied.all()):  # nothing to skip here: compacting and scattering back would only cost
+        keep, rows = bucketed_rows(self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)])
+        if rows.numel() == points.shape[0]:  # the MLPs' row bucket is all of them: compacting would only cost
             return self.field.density_and_features(points)
-        keep, rows = bucketed_rows(occupied)
         sigma, geo = self.field.density_and_features(points[rows])
         sigmas = sigma.new_zeros(points.shape[0]).index_copy_(0, keep, sigma[: keep.numel()])
         return sigmas, geo.new_zeros(points.shape[0], geo.shape[1]).index_copy_(0, keep, geo[: keep.numel()])

@@ -239,6 +239,36 @@ def test_renders_skip_empty_cells_and_change_the_image_by_less_than_their_opacit
     assert torch.nanmedian((skipping.depth - exact.depth).abs()) < 1e-3
 
 
+def test_a_render_with_too_few_empty_samples_to_save_a_row_bucket_evaluates_every_sample(room):
+    from nerfslam.mapping.nerf.occupancy import cell_indices
+
+    mapper = _mapper(room, depth_loss="raw")
+    mapper.add_packet(room_packet(room, range(0, 8, 2)))
+    mapper.step()
+    pose = torch.from_numpy(room.poses[3]).float()
+    mapper.config.render_skip_alpha = 0.0
+    evaluated = []
+    density_and_features = mapper.field.density_and_features
+    mapper.field.density_and_features = lambda points: evaluated.append(points) or density_and_features(points)
+    exact = mapper.render(pose, room.intrinsics)
+    # A snapshot in which only the cell of one sample of the first chunk is empty (a foggy map).
+    resolution = mapper.config.render_grid_resolution
+    cells = cell_indices(evaluated[0], mapper.field.bounds, resolution)
+    hit, counts = cells.unique(return_counts=True)
+    occupied = torch.ones(resolution**3, dtype=torch.bool)
+    occupied[hit[counts.argmin()]] = False
+    assert counts.min() < len(cells) / 256  # fewer empty samples than a row bucket's granularity
+    mapper.config.render_skip_alpha = 1e-3
+    mapper._render_grid = (mapper.iteration, occupied)
+    evaluated.clear()
+    whole = mapper.render(pose, room.intrinsics)
+    # Every sample evaluated, in its own order (compacting would put the empty cell's rows last and
+    # give them density 0).
+    assert sum(len(points) for points in evaluated) == room.intrinsics.width * room.intrinsics.height * TINY["samples_per_ray"]
+    assert torch.equal(cell_indices(evaluated[0], mapper.field.bounds, resolution), cells)
+    assert torch.equal(whole.rgb, exact.rgb) and torch.equal(whole.depth.nan_to_num(), exact.depth.nan_to_num())
+
+
 def test_bucketed_rows_are_the_mask_then_distinct_padding_to_a_bucket():
     from nerfslam.mapping.nerf.mapper import bucketed_rows
     from nerfslam.mapping.nerf.mlp import row_bucket
