@@ -334,8 +334,9 @@ def bench_tracking(args: argparse.Namespace) -> dict:
 
 def bench_evaluation(args: argparse.Namespace) -> dict:
     """A final evaluation of a finished NeRF run (``--checkpoint RUN_DIR``, its ``config.yaml``
-    re-read) timed with and without the renders' empty-space skip, and how far the metrics move
-    between the two (the skip must stay within rendering noise: 0.1 dB, 1 % of Depth L1)."""
+    re-read) timed with and without the renders' empty-space skip, interleaved (one untimed round
+    first, which also reads the ground truth; medians of ``--evaluation-repeats``), and how far the
+    metrics move between the two (the skip must stay within rendering noise: 0.1 dB, 1 % of Depth L1)."""
     from pathlib import Path
 
     from nerfslam.config.registry import build
@@ -349,13 +350,19 @@ def bench_evaluation(args: argparse.Namespace) -> dict:
     config = load_experiment(run_dir / "config.yaml").runs[0].config
     evaluator = Evaluator(build("dataset", config.dataset), config.eval, "cpu")
     mapper = NeRFMapper.load(run_dir)
-    result: dict = {"run": str(run_dir), "render_skip_alpha": mapper.config.render_skip_alpha}
-    for name, alpha in (("every_sample", 0.0), ("skip_empty", mapper.config.render_skip_alpha)):
-        mapper.config.render_skip_alpha = alpha
-        start = time.perf_counter()
-        metrics = evaluator.evaluate(mapper, final=True)
-        result[name] = {"seconds": round(time.perf_counter() - start, 2),
-                        **{p: {k: metrics[p][k] for k in ("psnr", "depth_l1_cm")} for p in PROTOCOLS if p in metrics}}
+    alphas = {"every_sample": 0.0, "skip_empty": mapper.config.render_skip_alpha}
+    metrics: dict[str, dict] = {}
+
+    def evaluate(name: str) -> None:
+        mapper.config.render_skip_alpha = alphas[name]
+        metrics[name] = evaluator.evaluate(mapper, final=True)
+
+    seconds = interleaved_medians({name: (lambda n=name: evaluate(n)) for name in alphas}, args.evaluation_repeats, warmup=1)
+    result: dict = {"run": str(run_dir), "render_skip_alpha": alphas["skip_empty"], "repeats": args.evaluation_repeats}
+    for name in alphas:
+        result[name] = {"seconds": round(seconds[name]["wall_s"], 2),
+                        **{p: {k: metrics[name][p][k] for k in ("psnr", "depth_l1_cm")} for p in PROTOCOLS if p in metrics[name]}}
+    result["skip_over_every_sample"] = round(seconds["skip_empty"]["wall_s"] / seconds["every_sample"]["wall_s"], 3)
     result["change"] = {p: {"psnr_db": result["skip_empty"][p]["psnr"] - result["every_sample"][p]["psnr"],
                             "depth_l1_relative": result["skip_empty"][p]["depth_l1_cm"] / result["every_sample"][p]["depth_l1_cm"] - 1}
                         for p in PROTOCOLS if p in result["every_sample"]}
@@ -383,6 +390,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--mapper-samples", type=int, default=48, help="stratified samples per ray")
     parser.add_argument("--tracking-frames", type=int, default=200, help="synthetic frames the tracker runs on")
     parser.add_argument("--checkpoint", help="evaluation: a finished NeRF run folder (nerf_mapper.ckpt, config.yaml)")
+    parser.add_argument("--evaluation-repeats", type=int, default=2,
+                        help="timed final evaluations per mode (each tens of seconds at 320x240)")
     return parser.parse_args(argv)
 
 
