@@ -448,9 +448,10 @@ class NeRFMapper:
             self._render_grid = (self.iteration, None if bool(occupied.all()) else occupied)
         if self._render_grid[1] is None:
             return self.field.density_and_features(points)
-        keep, rows = bucketed_rows(self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)])
-        if rows.numel() == points.shape[0]:  # the MLPs' row bucket is all of them: compacting would only cost
+        occupied = self._render_grid[1][cell_indices(points, self.field.bounds, c.render_grid_resolution)]
+        if row_bucket(int(occupied.sum())) >= points.shape[0]:  # the MLPs would get every row: compacting only costs
             return self.field.density_and_features(points)
+        keep, rows = bucketed_rows(occupied)
         sigma, geo = self.field.density_and_features(points[rows])
         sigmas = sigma.new_zeros(points.shape[0]).index_copy_(0, keep, sigma[: keep.numel()])
         return sigmas, geo.new_zeros(points.shape[0], geo.shape[1]).index_copy_(0, keep, geo[: keep.numel()])
