@@ -4,7 +4,9 @@ Takes the latest depth and variance the tracker sent for each keyframe (:func:`k
 each packet, newer ones replacing older), then compares them with ground truth after the one global
 Sim(3) scale (monocular trackers work in their own units):
 
-- ``depth_error_cm``: mean and median absolute depth error over pixels valid in both;
+- ``depth_error_cm``: mean and median absolute depth error over pixels valid in both, and
+  ``coverage``, the share of the pixels with ground truth that have a valid depth (the errors are
+  over these only: a tracker that sends fewer depths is judged on fewer pixels);
 - ``depth_uncertainty.spearman``: rank correlation of the predicted sigma with the absolute error
   (does the tracker know where it is wrong?), and the mean error of the pixels below and above the
   median sigma;
@@ -36,18 +38,22 @@ def keyframe_depths(packet: KeyframePacket) -> dict[int, tuple[np.ndarray, np.nd
             for k, index in enumerate(packet.frame_ids.tolist())}
 
 
-def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float) -> tuple[np.ndarray, np.ndarray]:
+def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float
+                       ) -> tuple[np.ndarray, np.ndarray, int]:
     """Absolute depth error and predicted sigma ``(P,)`` each, in metres, over the pixels valid in
-    both the tracker's depth and the ground truth (arguments as :func:`tracker_depth_metrics`)."""
+    both the tracker's depth and the ground truth, and the count of pixels with ground truth
+    (arguments as :func:`tracker_depth_metrics`)."""
     errors, sigmas = [np.zeros(0)], [np.zeros(0)]
+    with_truth = 0
     for index, (depth, variance) in sorted(depths.items()):
         gt = ground_truth.depth(index)
         if gt is None or gt.shape != depth.shape:
             continue
         valid = valid_depth(depth) & valid_depth(gt)  # a packet's valid depth has a finite, positive variance
+        with_truth += int(valid_depth(gt).sum())
         errors.append(np.abs(depth[valid] * scale - gt[valid]))
         sigmas.append(np.sqrt(variance[valid]) * scale)
-    return np.concatenate(errors), np.concatenate(sigmas)
+    return np.concatenate(errors), np.concatenate(sigmas), with_truth
 
 
 def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weights: np.ndarray | None = None
@@ -107,7 +113,7 @@ def uncertainty_deciles(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground
         :func:`calibration_bins` of the errors with those weights (metres; lists); ``{}`` with fewer
         than 10 pixels.
     """
-    error, sigma = _errors_and_sigmas(depths, ground_truth, scale)
+    error, sigma, _ = _errors_and_sigmas(depths, ground_truth, scale)
     if len(error) < 10:
         return {}
     weight = 1.0 / np.maximum((sigma / scale) ** 2, variance_floor)
@@ -128,11 +134,11 @@ def tracker_depth_metrics(depths: dict[int, tuple[np.ndarray, np.ndarray]], grou
         scale: map units -> metres (the Sim(3) scale of the trajectory alignment).
 
     Returns:
-        ``{"depth_error_cm": {"mean", "median"}, "depth_uncertainty": {"spearman", "within_1sigma",
+        ``{"depth_error_cm": {"mean", "median", "coverage"}, "depth_uncertainty": {"spearman", "within_1sigma",
         "error_below_median_sigma_cm", "error_above_median_sigma_cm", "pixels"}}``, or ``{}`` when no
         pixel can be compared.
     """
-    error, sigma = _errors_and_sigmas(depths, ground_truth, scale)
+    error, sigma, with_truth = _errors_and_sigmas(depths, ground_truth, scale)
     if not len(error):
         return {}
     step = max(1, len(error) // MAX_PIXELS)
@@ -142,7 +148,8 @@ def tracker_depth_metrics(depths: dict[int, tuple[np.ndarray, np.ndarray]], grou
     rho = float(spearmanr(sigma[::step], error[::step]).statistic) if np.ptp(sigma) > 0 else None
     below = sigma <= np.median(sigma)
     return {
-        "depth_error_cm": {"mean": float(error.mean() * 100), "median": float(np.median(error) * 100)},
+        "depth_error_cm": {"mean": float(error.mean() * 100), "median": float(np.median(error) * 100),
+                           "coverage": len(error) / with_truth},
         "depth_uncertainty": {
             "spearman": rho,
             "within_1sigma": float(np.mean(error <= sigma)),

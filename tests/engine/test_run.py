@@ -197,6 +197,12 @@ def test_tracker_depth_metrics_rank_sigma_against_error():
     assert inflated["depth_uncertainty"]["within_1sigma"] == pytest.approx(0.9973, abs=0.005)
     shuffled = tracker_depth_metrics({0: (depth, rng.permutation(sigma.ravel()).reshape(gt.shape) ** 2)}, truth, 1.0)
     assert abs(shuffled["depth_uncertainty"]["spearman"]) < 0.1
+    assert calibrated["depth_error_cm"]["coverage"] == 1.0
+    # a tracker that sends the left half only is judged on it, and its coverage says so
+    half = np.where(np.arange(gt.shape[1]) < gt.shape[1] // 2, depth, 0.0)
+    covered = tracker_depth_metrics({0: (half, np.where(half > 0, sigma**2, np.inf))}, truth, 1.0)
+    assert covered["depth_error_cm"]["coverage"] == 0.5
+    assert covered["depth_error_cm"]["mean"] == pytest.approx(np.abs(depth - gt)[:, : gt.shape[1] // 2].mean() * 100, rel=1e-4)
     # every pixel invalid under the packets' rule (depth 0, variance inf): nothing to compare
     assert tracker_depth_metrics({0: (np.zeros_like(depth), np.full_like(depth, np.inf))}, truth, 1.0) == {}
 
