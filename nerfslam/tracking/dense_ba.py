@@ -62,6 +62,9 @@ from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
 
 log = logging.getLogger(__name__)
 
+_ESTIMATORS = {"ransac": cv2.RANSAC, "lmeds": cv2.LMEDS}
+"""The two-view start's robust estimators of the essential matrix (``init_estimator``)."""
+
 
 @dataclasses.dataclass
 class DenseBAConfig(ComponentConfig):
@@ -148,6 +151,15 @@ class DenseBAConfig(ComponentConfig):
     logged.  Measured on the ten benchmark scenes and the TUM clip, a keyframe's flow from its
     newest neighbour passed on 0.74 of the pixels at least (attic; medians 0.91-0.97), so the check
     never fired there; 0 turns it off."""
+    init_estimator: str = "ransac"
+    """How the two-view start fits the essential matrix: ``ransac`` (OpenCV's, inliers within 0.5 BA
+    pixels) or ``lmeds`` (least median of squares, no inlier threshold).  The start's flow is often
+    precise to a few hundredths of a pixel while its baseline is small, so that every essential
+    matrix of a wide family fits all of it within 0.5 pixel and RANSAC returns any of them:
+    bedroom at full-resolution DIS (``flow.finest_scale: 0``) gave translation directions 96-102 deg
+    off at 4.7 and 7.8 cm baselines (LMedS 0.2-1.2 deg), a start that its subsets confirmed and whose
+    error the fixed start keyframes kept (ATE 7.7 cm against 1.6).  ``ransac`` is what runs before
+    it computed."""
     init_top_fraction: float = 0.3
     """The essential matrix is estimated from this fraction of pixels with the most confident flow."""
     init_subsets: int = 4
@@ -172,12 +184,13 @@ class DenseBAConfig(ComponentConfig):
                         ("loop_edges", self.loop_edges >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
+                        ("init_estimator", self.init_estimator in _ESTIMATORS),
                         ("init_min_consistent", 0 <= self.init_min_consistent <= 1),
                         ("lost_min_consistent", 0 <= self.lost_min_consistent <= 1)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
                                   "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], neighbors >= 1, init_subsets >= 0, "
-                                  "init_max_disagreement_deg in (0, 180], init_min_consistent and lost_min_consistent in [0, 1])")
+                                  f"init_max_disagreement_deg in (0, 180], init_estimator in {sorted(_ESTIMATORS)}, init_min_consistent and lost_min_consistent in [0, 1])")
 
 
 @dataclasses.dataclass
@@ -383,12 +396,12 @@ class DenseBATracker:
 
     def _essential_pose(self, pts_a: np.ndarray, pts_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(R, t, inliers)`` from the essential matrix of BA-pixel correspondences ``pts_a, pts_b
-        (N, 2)`` (RANSAC, then the decomposition with the most points in front of both cameras);
+        (N, 2)`` (``init_estimator``, then the decomposition with the most points in front of both cameras);
         None with fewer than 50 correspondences or inliers."""
         if len(pts_a) < 50:
             return None
         K = self.ba_intrinsics.K
-        E, mask = cv2.findEssentialMat(pts_a, pts_b, K, method=cv2.RANSAC, prob=0.999, threshold=0.5)
+        E, mask = cv2.findEssentialMat(pts_a, pts_b, K, method=_ESTIMATORS[self.config.init_estimator], prob=0.999, threshold=0.5)
         if E is None or E.shape[0] < 3:
             return None
         _, R, t, mask = cv2.recoverPose(E[:3], pts_a, pts_b, K, mask=mask)

@@ -36,7 +36,9 @@ class FlowConfig:
     preset: str = "medium"
     """DIS preset: ``ultrafast``, ``fast`` or ``medium``."""
     finest_scale: int = -1
-    """Finest pyramid level DIS refines (0 = full resolution); -1 keeps the preset's."""
+    """Finest pyramid level DIS refines for the BA's flow pairs (0 = full resolution); -1 keeps the
+    preset's (``medium``: 1, half resolution).  The per-frame keyframe test, which needs only the
+    mean flow, always keeps the preset's."""
     max_width: int = 320
     """Images wider than this are downscaled before the flow is computed."""
     fb_sigma_px: float = 0.5
@@ -151,6 +153,8 @@ class DISFlow:
         self.config = config
         self.ba_size = (ba_width, ba_height)
         self._dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
+        # The keyframe test only needs the mean flow: the preset's own finest level serves it.
+        self._dis_test = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
         if config.finest_scale >= 0:
             self._dis.setFinestScale(config.finest_scale)
 
@@ -164,18 +168,20 @@ class DISFlow:
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         return FlowImage(gray, texture_confidence(gray, self.config.texture_tau))
 
-    def _raw(self, a: FlowImage, b: FlowImage, initial: np.ndarray | None = None) -> np.ndarray:
-        """DIS flow from ``a`` to ``b`` at flow resolution, refined from ``initial`` (BA grid) if given."""
+    def _raw(self, a: FlowImage, b: FlowImage, initial: np.ndarray | None = None,
+             dis: cv2.DISOpticalFlow | None = None) -> np.ndarray:
+        """DIS flow from ``a`` to ``b`` at flow resolution, refined from ``initial`` (BA grid) if given,
+        by ``dis`` (default: the pairs' estimator)."""
         if initial is not None:
             initial = _resized(initial, a.gray.shape[::-1], vector=True, interpolation=cv2.INTER_LINEAR)
-        return self._dis.calc(a.gray, b.gray, initial)
+        return (dis or self._dis).calc(a.gray, b.gray, initial)
 
     def _to_ba(self, field: np.ndarray, vector: bool) -> np.ndarray:
         """Area-average a flow-resolution ``field`` onto the BA grid (flow vectors also rescaled)."""
         return _resized(field, self.ba_size, vector, cv2.INTER_AREA)
 
     def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
-        return self._to_ba(self._raw(a, b), vector=True)
+        return self._to_ba(self._raw(a, b, dis=self._dis_test), vector=True)
 
     def pair(self, a: FlowImage, b: FlowImage, initial_ab: np.ndarray | None = None,
              initial_ba: np.ndarray | None = None) -> FlowPair:

@@ -75,16 +75,17 @@ ONLINE_DIORAMA_HASH_BEFORE_GLOBAL_BA = "80ce84bf28603df5"
 (results/online at c4653ac, regenerated since with the global BA on)."""
 
 
-@pytest.mark.parametrize("key, value", [("seeded_neighbors", 1), ("fill_smoothness", 10.0), ("global_ba", True)])
-def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, value):
-    """tracker.seeded_neighbors, fill_smoothness and global_ba came after finished runs: at the value
-    that computes what those runs did (0, 0.0, False) a config keeps the hash it had without the key,
+@pytest.mark.parametrize("key, old, value", [("seeded_neighbors", 0, 1), ("fill_smoothness", 0.0, 10.0),
+                                             ("global_ba", False, True), ("init_estimator", "ransac", "lmeds")])
+def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, old, value):
+    """tracker.seeded_neighbors, fill_smoothness, global_ba and init_estimator came after finished
+    runs: at the value that computes what those runs did (0, 0.0, False, ransac) a config keeps the hash it had without the key,
     pinned here by a hash recorded by a real run; any other value is a new run."""
     from nerfslam.config.sweep import config_hash
 
     experiment = load_experiment(REPO / "conf" / "online.yaml", ["tracker.global_ba=false"])
     base = next(r for r in experiment.runs if r.run_id == "offline__scene-diorama").config
-    assert getattr(base.tracker, key) == 0
+    assert getattr(base.tracker, key) == old
     changed = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **{key: value}))
     assert config_hash(changed) != config_hash(base)
     assert config_hash(base) == ONLINE_DIORAMA_HASH_BEFORE_GLOBAL_BA

@@ -33,6 +33,17 @@ def test_shift_recovered_on_ba_grid():
     assert np.allclose(flow.forward(flow.prepare(a), flow.prepare(b))[inner], pair.flow_ab[inner], atol=0.05)
 
 
+def test_a_finer_pair_flow_leaves_the_keyframe_test_at_the_presets_scale():
+    """``finest_scale`` refines the BA's pairs only: the per-frame keyframe test's flow is the same
+    as the preset's, and the pairs' flow is not."""
+    big = textured(200, 260, blur=2)
+    flow_images = big[20:180, 20:240], big[17:177, 14:234]
+    preset, fine = (DISFlow(FlowConfig(finest_scale=scale), ba_width=55, ba_height=40) for scale in (-1, 0))
+    images = [fine.prepare(x) for x in flow_images]
+    assert np.array_equal(fine.forward(*images), preset.forward(*images))
+    assert not np.array_equal(fine.pair(*images).flow_ab, preset.pair(*images).flow_ab)
+
+
 def test_a_long_shift_is_found_from_an_initial_flow_and_lost_without_it():
     """40 px at full resolution (10 on the 1/4 BA grid) is beyond DIS's pyramid on a 160 px image;
     seeded with a BA-grid flow 1 BA pixel off, DIS refines it to the shift, both ways."""

@@ -136,3 +136,29 @@ def test_the_real_clip_played_backwards_is_not_mirrored(tmp_path):
     tracker, _ = track(sequence.intrinsics, sequence.observations())
     worst_deg, ate, length = mirror_and_ate(tracker, sequence.ground_truth.poses)
     assert worst_deg < MIRRORED_DEG and ate < 0.05 * length
+
+
+def test_least_median_squares_finds_the_translation_that_precise_flow_at_a_small_baseline_hides_from_ransac():
+    """Flow precise to 0.02 BA px over a 5 cm baseline at 1.5-3 m: a wide family of essential
+    matrices fits every vector within RANSAC's 0.5 px, and RANSAC returns translations up to tens of
+    degrees off; least median of squares (``init_estimator: lmeds``) has no threshold to hide in."""
+    from nerfslam.geometry.camera import Intrinsics
+
+    intrinsics = Intrinsics(fx=160.0, fy=160.0, cx=160.0, cy=120.0, width=320, height=240)
+    angle = np.radians(1.0)
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    t = np.array([0.05, 0.0, 0.0])
+    errors = {}
+    for estimator in ("ransac", "lmeds"):
+        tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(init_estimator=estimator), intrinsics=intrinsics)
+        K = tracker.ba_intrinsics.K
+        errors[estimator] = []
+        for seed in range(6):
+            rng = np.random.default_rng(seed)
+            pixels = np.c_[rng.uniform(0, 80, 1500), rng.uniform(0, 60, 1500)]
+            points = np.c_[pixels, np.ones(1500)] @ np.linalg.inv(K).T * rng.uniform(1.5, 3.0, 1500)[:, None]
+            seen = (points @ R.T + t) @ K.T
+            _, t_est, _ = tracker._essential_pose(pixels, seen[:, :2] / seen[:, 2:] + rng.normal(0, 0.02, (1500, 2)))
+            errors[estimator].append(np.degrees(np.arccos(np.clip(t_est @ t / np.linalg.norm(t), -1, 1))))
+    assert max(errors["lmeds"]) < 5.0
+    assert max(errors["ransac"]) > 30.0  # the failure the option exists for
