@@ -38,7 +38,16 @@ class FlowConfig:
     finest_scale: int = -1
     """Finest pyramid level DIS refines for the BA's flow pairs (0 = full resolution); -1 keeps the
     preset's (``medium``: 1, half resolution).  The per-frame keyframe test, which needs only the
-    mean flow, always keeps the preset's."""
+    mean flow, always keeps the preset's.  At 0, with ``tracker.init_estimator: lmeds`` (which the
+    more precise flow needs at the start), ``experiments/depth_calibration.py conf/slam.yaml``
+    (one thread) had a lower ATE on all ten benchmark scenes and the TUM clip (gallery 3.39 ->
+    1.41, library 1.54 -> 0.70, studio 2.74 -> 1.73, diorama 0.54 -> 0.20 cm; TUM 0.88 -> 0.70)
+    and a lower mean depth error on all eleven (lounge 42.7 -> 20.2, library 16.5 -> 8.3, gallery
+    22.8 -> 14.9 cm; kitchen 20.0 -> 19.9); on diorama a NeRF (350 steps) on its depths reached
+    9.50 cm Depth L1 weighted and 10.63 raw (11.27 and 11.59 before).  It costs tracking speed:
+    diorama 8.2-8.7 frames/s against 10.0-12.0 on one core, TUM 12.7 against 20.1 (a full-resolution
+    DIS call takes 4x the half-resolution one).  The default stays -1 until the committed results
+    are regenerated with it (every tracked run changes)."""
     max_width: int = 320
     """Images wider than this are downscaled before the flow is computed."""
     fb_sigma_px: float = 0.5
