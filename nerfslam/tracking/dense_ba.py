@@ -31,10 +31,10 @@ the image (:func:`nerfslam.tracking.covariance.upsample_depth`); a pixel whose i
 at a clamp bound was never measured and is sent invalid (depth 0, variance inf), unless filled.
 Sending invalid also the depths whose flow information does not bound them (``p rho^2 < 1`` before
 the variance factor: what propagation and the prior left, e.g. the start's median on a textureless
-wall) was measured and dropped: it covers 37-39 % of the pixels of diorama and the TUM clip, and
+wall) was measured and dropped: it keeps 37-39 % of the pixels of diorama and the TUM clip, and
 their error falls (diorama mean 12.1 -> 5.1 cm, TUM median 59.5 -> 2.9 cm), but a NeRF on diorama
-(350 steps, raw depth) goes from 13.0 to 44.5 cm Depth L1 in the same scene box, and on TUM
-from 172.8 to 177.3 cm: those depths are weak, not worthless, to the mapper.  The fixed
+(350 steps, raw depth) goes from 13.0 to 44.5 cm Depth L1 in a scene box padded to about the
+same size, and on TUM from 172.8 to 177.3 cm: those depths are weak, not worthless, to the mapper.  The fixed
 keyframes of the window are the gauge: their pose covariances are zero.
 
 Per-pixel terms are float32 and the normal equations float64.  The work is many small tensor
