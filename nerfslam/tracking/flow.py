@@ -161,10 +161,10 @@ class DISFlow:
     def __init__(self, config: FlowConfig, ba_width: int, ba_height: int) -> None:
         self.config = config
         self.ba_size = (ba_width, ba_height)
-        self._dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
         # The keyframe test only needs the mean flow: the preset's own finest level serves it.
-        self._dis_test = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
+        self._dis_test = self._dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
         if config.finest_scale >= 0:
+            self._dis = cv2.DISOpticalFlow_create(_PRESETS[config.preset])
             self._dis.setFinestScale(config.finest_scale)
 
     def prepare(self, rgb: np.ndarray) -> FlowImage:
@@ -177,20 +177,18 @@ class DISFlow:
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         return FlowImage(gray, texture_confidence(gray, self.config.texture_tau))
 
-    def _raw(self, a: FlowImage, b: FlowImage, initial: np.ndarray | None = None,
-             dis: cv2.DISOpticalFlow | None = None) -> np.ndarray:
-        """DIS flow from ``a`` to ``b`` at flow resolution, refined from ``initial`` (BA grid) if given,
-        by ``dis`` (default: the pairs' estimator)."""
+    def _raw(self, a: FlowImage, b: FlowImage, initial: np.ndarray | None = None) -> np.ndarray:
+        """DIS flow from ``a`` to ``b`` at flow resolution, refined from ``initial`` (BA grid) if given."""
         if initial is not None:
             initial = _resized(initial, a.gray.shape[::-1], vector=True, interpolation=cv2.INTER_LINEAR)
-        return (dis or self._dis).calc(a.gray, b.gray, initial)
+        return self._dis.calc(a.gray, b.gray, initial)
 
     def _to_ba(self, field: np.ndarray, vector: bool) -> np.ndarray:
         """Area-average a flow-resolution ``field`` onto the BA grid (flow vectors also rescaled)."""
         return _resized(field, self.ba_size, vector, cv2.INTER_AREA)
 
     def forward(self, a: FlowImage, b: FlowImage) -> np.ndarray:
-        return self._to_ba(self._raw(a, b, dis=self._dis_test), vector=True)
+        return self._to_ba(self._dis_test.calc(a.gray, b.gray, None), vector=True)
 
     def pair(self, a: FlowImage, b: FlowImage, initial_ab: np.ndarray | None = None,
              initial_ba: np.ndarray | None = None) -> FlowPair:
