@@ -79,6 +79,11 @@ class EvalConfig:
     schedule_views: int = 4
     """Views per protocol in the evaluations during the run (convergence curves); cheaper than the
     final one, evenly spread."""
+    schedule_pixel_stride: int = 1
+    """The evaluations during the run score every this-many-th pixel in each direction of each view
+    (a render costs its pixels; :meth:`~nerfslam.geometry.camera.Intrinsics.subsampled`): the
+    convergence curves' PSNR and Depth L1 are then estimates over a regular pixel sample, and their
+    SSIM that of the subsampled images.  The final evaluation scores every pixel."""
     mesh_metrics: bool = True
     """At the end of a run, mesh the map and score it against the dataset's ground-truth mesh, when
     it ships one (``metrics.mesh``: accuracy, completion, completion ratio; see
@@ -91,6 +96,8 @@ class EvalConfig:
         unknown = [p for p in self.protocols if p not in PROTOCOLS]
         if unknown:
             raise ConfigError(f"eval.protocols: unknown protocol {unknown[0]!r}; known: {', '.join(PROTOCOLS)}")
+        if not self.schedule_pixel_stride >= 1:
+            raise ConfigError(f"eval.schedule_pixel_stride: must be at least 1, got {self.schedule_pixel_stride!r}")
         for key in ("width", "height", "held_out_stride", "max_views", "schedule_views"):
             if not getattr(self, key) >= 0:
                 raise ConfigError(f"eval.{key}: must be non-negative, got {getattr(self, key)!r}")

@@ -58,6 +58,10 @@ def psnr(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = N
     return math.inf if mse == 0.0 else -10.0 * math.log10(mse)
 
 
+SSIM_MIN_SIDE = 11
+"""SSIM's Gaussian window (11 pixels, sigma 1.5, as Wang et al. 2004): no smaller image has an SSIM."""
+
+
 def _gaussian_kernel(sigma: float, radius: int, device: torch.device) -> torch.Tensor:
     """Normalised 1-D Gaussian ``(2 radius + 1,)`` in float64."""
     x = torch.arange(-radius, radius + 1, dtype=torch.float64, device=device)
@@ -88,9 +92,9 @@ def ssim(
     _check_images(pred, target, "ssim")
     if pred.ndim != 3:
         raise ValueError(f"ssim expects images of shape (H, W, C), got {tuple(pred.shape)}")
-    radius, sigma = 5, 1.5
-    if min(pred.shape[:2]) < 2 * radius + 1:
-        raise ValueError(f"ssim needs images of at least 11x11 pixels, got {tuple(pred.shape[:2])}")
+    radius, sigma = SSIM_MIN_SIDE // 2, 1.5
+    if min(pred.shape[:2]) < SSIM_MIN_SIDE:
+        raise ValueError(f"ssim needs images of at least {SSIM_MIN_SIDE}x{SSIM_MIN_SIDE} pixels, got {tuple(pred.shape[:2])}")
     x = pred.to(torch.float64).permute(2, 0, 1).contiguous()  # (C, H, W)
     y = target.to(device=pred.device, dtype=torch.float64).permute(2, 0, 1).contiguous()
     # All five local statistics in one separable Gaussian blur over the 'valid' region (windows that

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from nerfslam.config.schema import EvalConfig
-from nerfslam.eval.metrics import ate_rmse, depth_errors, psnr, ssim, trajectory_length
+from nerfslam.eval.metrics import SSIM_MIN_SIDE, ate_rmse, depth_errors, psnr, ssim, trajectory_length
 from nerfslam.geometry.align import Sim3, align_poses
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Mapper, Render
@@ -63,8 +63,8 @@ class Evaluator:
         width, height = config.width or native.width, config.height or native.height
         self.intrinsics: Intrinsics = native if (width, height) == (native.width, native.height) else native.scaled(width, height)
         self._views: dict[tuple[bool, int], tuple[torch.Tensor, torch.Tensor]] = {}  # (novel?, index)
-        # Renders of the map state ``_renders_state``, (protocol, index) -> (c2w, render).
-        self._renders: dict[tuple[str, int], tuple[torch.Tensor, Render]] = {}
+        # Renders of the map state ``_renders_state``, (protocol, index, pixel stride) -> (c2w, render).
+        self._renders: dict[tuple[str, int, int], tuple[torch.Tensor, Render]] = {}
         self._renders_state: Hashable | None = None
         self.novel = sequence.ground_truth.novel_views if "novel_views" in config.protocols else None
         if "novel_views" in config.protocols and self.novel is None:
@@ -139,7 +139,8 @@ class Evaluator:
         Returns ``{"train_views": {...}, "held_out": {...}, "novel_views": {...}, "ate_rmse_cm": f,
         "trajectory_length_m": f, "sim3_scale": f}``; each protocol holds ``psnr, ssim, depth_l1_cm, depth_l1_covered_cm,
         depth_coverage, frames`` and ``per_frame`` lists (see :func:`~nerfslam.eval.metrics.depth_errors`).
-        ``final=False`` renders ``schedule_views`` views per protocol only.
+        ``final=False`` renders ``schedule_views`` views per protocol only, at every
+        ``schedule_pixel_stride``-th pixel.
 
         ``map_state`` is the caller's token for the map's state (the trainer's step and packet count):
         when it equals the previous call's, a view that call rendered from the same pose is not
@@ -170,28 +171,32 @@ class Evaluator:
         if map_state is None or map_state != self._renders_state:
             self._renders.clear()
         self._renders_state = map_state
+        stride = 1 if final else self.config.schedule_pixel_stride
         for protocol, pairs in views.items():
             if pairs:
-                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale)
+                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale, stride)
             elif final:
                 log.warning("eval: no %s view to render (every candidate is a keyframe?); the protocol is "
                             "missing from this run's results", protocol)
         return result
 
-    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float) -> dict:
-        """Scores of ``protocol``'s views ``pairs`` (index, map-frame c2w), reusing a kept render of
-        the same view from the same pose."""
+    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float,
+               stride: int) -> dict:
+        """Scores of ``protocol``'s views ``pairs`` (index, map-frame c2w) at every ``stride``-th
+        pixel, reusing a kept render of the same view from the same pose at the same stride."""
+        intrinsics, first = self.intrinsics.subsampled(stride), stride // 2
         per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_l1_covered_cm": [],
                                              "depth_coverage": []}
         for index, c2w in pairs:
-            rgb, depth = self._ground_truth_view(protocol, index)
+            rgb, depth = (image[first::stride, first::stride] for image in self._ground_truth_view(protocol, index))
             c2w = c2w.float()
-            kept = self._renders.get((protocol, index))
-            render = kept[1] if kept is not None and torch.equal(kept[0], c2w) else mapper.render(c2w, self.intrinsics)
-            self._renders[(protocol, index)] = (c2w, render)
+            kept = self._renders.get((protocol, index, stride))
+            render = kept[1] if kept is not None and torch.equal(kept[0], c2w) else mapper.render(c2w, intrinsics)
+            self._renders[(protocol, index, stride)] = (c2w, render)
             pred_rgb = render.rgb.to(self.device).float().clamp(0, 1)
             per_frame["psnr"].append(psnr(pred_rgb, rgb))
-            per_frame["ssim"].append(ssim(pred_rgb, rgb))
+            # A view subsampled below SSIM's window has none (the final evaluation's full views do).
+            per_frame["ssim"].append(ssim(pred_rgb, rgb) if min(rgb.shape[:2]) >= SSIM_MIN_SIDE else None)
             if (depth > 0).any():
                 for key, value in depth_errors(render.depth.to(self.device) * scale, depth).items():
                     per_frame[key].append(value)

@@ -39,6 +39,15 @@ class Intrinsics:
             self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width, height
         )
 
+    def subsampled(self, stride: int) -> "Intrinsics":
+        """The camera of every ``stride``-th pixel of this image in each direction, from pixel
+        ``stride // 2``: its pixel ``(u, v)`` is exactly this image's ``(stride * u + stride // 2,
+        stride * v + stride // 2)``, so a render with it equals those pixels of the full render (and
+        ``image[stride // 2::stride, stride // 2::stride]`` is its ground truth)."""
+        first = stride // 2
+        return Intrinsics(self.fx / stride, self.fy / stride, (self.cx - first) / stride, (self.cy - first) / stride,
+                          len(range(first, self.width, stride)), len(range(first, self.height, stride)))
+
     def unproject(self, u: Array, v: Array, z: Array | None = None) -> Array:
         """Camera-frame points ``(..., 3)`` of pixel columns ``u`` and rows ``v`` (same shape, numpy or
         torch, in their dtype) at z-depth ``z`` (same shape; None: 1, the ray direction with unit z).

@@ -28,9 +28,9 @@ def colour(points: np.ndarray) -> np.ndarray:
     return np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.5 + 0.2 * np.sin(x + y)], -1)
 
 
-def view_of_wall(c2w_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def view_of_wall(c2w_world: np.ndarray, intrinsics: Intrinsics = K) -> tuple[np.ndarray, np.ndarray]:
     """Ground truth seen from world pose ``c2w (4, 4)``: rgb ``(H, W, 3)`` and z-depth (metres)."""
-    rays = K.rays(dtype=torch.float64).numpy() @ c2w_world[:3, :3].T  # unit camera z
+    rays = intrinsics.rays(dtype=torch.float64).numpy() @ c2w_world[:3, :3].T  # unit camera z
     t = (WALL_Z - c2w_world[2, 3]) / rays[..., 2]
     hits = c2w_world[:3, 3] + t[..., None] * rays
     return colour(hits).astype(np.float32), t.astype(np.float32)
@@ -143,3 +143,54 @@ def test_views_of_an_unchanged_map_are_rendered_once():
     mapper.poses[0, 0, 3] += 0.1  # keyframe 0 moved, and the alignment with it: every aligned view's pose
     assert renders_of(evaluator, final=True, map_state=(8, 1))[0] == 1 + 4 + 4  # its train view, held-out, novel
     assert renders_of(evaluator, final=True)[0] == 12 and renders_of(evaluator, final=True)[0] == 12
+
+
+class BlurryMapOfWall(MapOfWall):
+    """A map of the wall that renders what ``intrinsics`` asks for, with colour and depth errors that
+    vary across the image (so that which pixels are scored changes the scores)."""
+
+    pixels = 0
+
+    def render(self, c2w_map: torch.Tensor, intrinsics: Intrinsics) -> Render:
+        self.pixels += intrinsics.width * intrinsics.height
+        c2w_world = WORLD_TO_MAP.inverse().apply_poses(c2w_map.double()[None])[0].numpy()
+        rgb, depth_m = view_of_wall(c2w_world, intrinsics)
+        # Errors that change from one pixel to the next (the rays are 0.05 apart in x and y).
+        ray = intrinsics.unproject(*np.meshgrid(np.arange(intrinsics.width), np.arange(intrinsics.height)))
+        rgb = np.clip(rgb + 0.2 * np.sin(40 * ray[..., :1] + 3), 0, 1).astype(np.float32)
+        depth = depth_m * (1 + 0.1 * np.cos(50 * ray[..., 1] + 1) ** 2)
+        return Render(rgb=torch.from_numpy(rgb), depth=torch.from_numpy(depth) * WORLD_TO_MAP.scale)
+
+
+@pytest.mark.parametrize("stride", [2, 3])
+def test_scheduled_evaluations_score_every_stride_th_pixel_of_the_full_render(stride):
+    from nerfslam.eval.metrics import depth_errors, psnr
+
+    world = world_poses(20, seed=0)
+    sequence = WallSequence(world)
+    config = EvalConfig(protocols=["train_views", "held_out"], held_out_stride=1, max_views=3, schedule_views=3,
+                        schedule_pixel_stride=stride)
+    mapper = BlurryMapOfWall([0, 5, 10, 15], world)
+    evaluator = Evaluator(sequence, config)
+    final = evaluator.evaluate(mapper, final=True, map_state=(1, 1))
+    full_pixels = mapper.pixels
+    scheduled = evaluator.evaluate(mapper, final=False, map_state=(1, 1))  # the final's renders are not reused
+    first = stride // 2
+    sub = K.subsampled(stride)
+    assert mapper.pixels - full_pixels == 6 * sub.width * sub.height
+    assert (sub.width, sub.height) == (len(range(first, 24, stride)), len(range(first, 18, stride)))
+    for protocol in ("train_views", "held_out"):
+        assert scheduled[protocol]["frames"] == final[protocol]["frames"]
+        for k, index in enumerate(final[protocol]["frames"]):
+            c2w = (mapper.poses[mapper.ids.tolist().index(index)] if protocol == "train_views"
+                   else evaluator.ground_truth_pose_in_map(index, evaluator.alignment(*mapper.keyframe_poses())[0].inverse()))
+            full = mapper.render(c2w.float(), K)
+            truth_rgb, truth_depth = view_of_wall(world[index])
+            cut = (slice(first, None, stride), slice(first, None, stride))
+            pred_rgb = full.rgb[cut].clamp(0, 1)
+            target_rgb = torch.from_numpy(truth_rgb)[cut]
+            per_frame = scheduled[protocol]["per_frame"]
+            assert per_frame["psnr"][k] == pytest.approx(psnr(pred_rgb, target_rgb), rel=1e-5)
+            assert per_frame["ssim"][k] is None  # 12x9 or 8x6: smaller than SSIM's window
+            expected = depth_errors(full.depth[cut] * final["sim3_scale"], torch.from_numpy(truth_depth)[cut])
+            assert per_frame["depth_l1_cm"][k] == pytest.approx(expected["depth_l1_cm"], rel=1e-4)

@@ -1,6 +1,7 @@
 """The one unprojection: Intrinsics.unproject inverts the pinhole projection, for numpy and torch."""
 
 import numpy as np
+import pytest
 import torch
 
 from nerfslam.geometry.camera import Intrinsics
@@ -29,3 +30,11 @@ def test_rays_are_the_unprojection_of_the_pixel_grid():
     # pixel (u, v) = (column, row); the principal point's ray is the optical axis
     np.testing.assert_allclose(rays[121, 159].numpy(), [-0.5 / 300.0, 0.0, 1.0], atol=1e-15)
     np.testing.assert_allclose(rays[0, 0].numpy(), [-159.5 / 300.0, -121.0 / 280.0, 1.0], rtol=1e-15)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_a_subsampled_camera_sees_exactly_every_stride_th_pixel(stride):
+    full = Intrinsics(200.0, 190.0, 160.3, 119.7, 321, 239)
+    sub = full.subsampled(stride)
+    first = stride // 2
+    torch.testing.assert_close(sub.rays(dtype=torch.float64), full.rays(dtype=torch.float64)[first::stride, first::stride])

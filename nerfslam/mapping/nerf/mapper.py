@@ -28,7 +28,7 @@ from nerfslam.interfaces import KeyframePacket, Render
 from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
-from nerfslam.mapping.nerf.meshing import fused_renders_mesh
+from nerfslam.mapping.nerf.meshing import fused_renders_mesh, mesh_views
 from nerfslam.mapping.nerf.mlp import row_bucket
 from nerfslam.mapping.nerf.occupancy import OccupancyGrid, PackedSamples, cell_indices, density_snapshot, terminate_early
 from nerfslam.mapping.nerf.pose_refinement import PoseCorrections
@@ -151,13 +151,19 @@ class NeRFMapperConfig(ComponentConfig):
     """Cells per axis of that snapshot."""
     min_opacity: float = 0.05
     """Rendered depth is NaN where the accumulated opacity is below this."""
+    mesh_view_stride: int = 1
+    """:meth:`NeRFMapper.mesh` fuses the renders of every this-many-th keyframe (and the last): the
+    keyframes are spaced by image motion, so a stride keeps the views' overlap whatever the scene's
+    size, and the renders are copies of one field, so a surface needs one view, not its every
+    keyframe (see :func:`~nerfslam.mapping.nerf.meshing.mesh_views`)."""
 
     def __post_init__(self) -> None:
         if self.sampler not in SAMPLERS:
             raise ConfigError(f"mapper.sampler: expected one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if self.depth_loss not in DEPTH_LOSSES:
             raise ConfigError(f"mapper.depth_loss: expected one of {', '.join(DEPTH_LOSSES)}, got {self.depth_loss!r}")
-        for key in ("rays_per_batch", "samples_per_ray", "render_chunk", "occupancy_resolution", "occupancy_max_samples"):
+        for key in ("rays_per_batch", "samples_per_ray", "render_chunk", "occupancy_resolution", "occupancy_max_samples",
+                    "mesh_view_stride"):
             if getattr(self, key) <= 0:
                 raise ConfigError(f"mapper.{key} must be positive, got {getattr(self, key)}")
         if not 0.0 <= self.guided_fraction <= 1.0:
@@ -328,15 +334,16 @@ class NeRFMapper:
             return self.keyframes.frame_ids.clone(), self._refined_poses(grad=False).cpu()
 
     def mesh(self, resolution: int = 256) -> trimesh.Trimesh:
-        """The field's surface in the map frame, vertex-coloured: the renders of every keyframe from
-        its refined pose fused into a TSDF of ``resolution`` voxels along the box's longest side (see
-        :mod:`nerfslam.mapping.nerf.meshing`)."""
+        """The field's surface in the map frame, vertex-coloured: the renders of every
+        ``mesh_view_stride``-th keyframe from its refined pose fused into a TSDF of ``resolution``
+        voxels along the box's longest side (see :mod:`nerfslam.mapping.nerf.meshing`)."""
         self.build_field()
         if self.keyframes.intrinsics is None:
             raise ValueError("NeRFMapper.mesh: the keyframes' intrinsics are unknown (a checkpoint written "
                              "before they were saved); rerun to get a map that can be meshed")
         _, poses = self.keyframe_poses()
-        return fused_renders_mesh(self.render, poses, self.keyframes.intrinsics, self._bounds, resolution)
+        views = mesh_views(len(poses), self.config.mesh_view_stride)
+        return fused_renders_mesh(self.render, poses[views], self.keyframes.intrinsics, self._bounds, resolution)
 
     def save(self, run_dir: Path) -> None:
         """Write ``nerf_mapper.ckpt`` into ``run_dir``: config, bounds, field state (hash table and MLP

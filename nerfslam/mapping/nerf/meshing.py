@@ -34,6 +34,13 @@ TRUNCATION_VOXELS = 4.0
 """TSDF truncation: the renders are exact copies of one surface, so a few voxels suffice."""
 
 
+def mesh_views(keyframes: int, stride: int) -> list[int]:
+    """Indices of the keyframes whose renders are fused: every ``stride``-th of ``keyframes``, from
+    the first, and the last, so that both ends of the path are seen."""
+    views = list(range(0, keyframes, stride))
+    return views + [keyframes - 1] if keyframes and views[-1] != keyframes - 1 else views
+
+
 def fused_renders_mesh(render: Callable[[torch.Tensor, Intrinsics], Render], c2w: torch.Tensor,
                        intrinsics: Intrinsics, bounds: np.ndarray, resolution: int) -> trimesh.Trimesh:
     """Fuse ``render``'s depth and colour from each of ``c2w (K, 4, 4)`` (seen with ``intrinsics``,

@@ -280,3 +280,20 @@ def test_bucketed_rows_are_the_mask_then_distinct_padding_to_a_bucket():
     assert rows.unique().numel() == rows.numel() and not mask[rows[active.numel():]].any()
     full = torch.ones(300, dtype=torch.bool)
     assert bucketed_rows(full)[1].numel() == 300  # never more rows than there are
+
+
+@pytest.mark.parametrize("stride, views", [(1, [0, 1, 2, 3, 4, 5, 6]), (3, [0, 3, 6]), (4, [0, 4, 6]), (9, [0, 6])])
+def test_the_mesh_fuses_every_stride_th_keyframe_and_the_last(room, stride, views):
+    mapper = _mapper(room, mesh_view_stride=stride)
+    mapper.add_packet(room_packet(room, range(7)))
+    mapper.step()
+    rendered = []
+    render = mapper.render
+    mapper.render = lambda c2w, intrinsics: rendered.append(c2w) or render(c2w, intrinsics)
+    mapper.mesh(16)
+    _, poses = mapper.keyframe_poses()
+    assert len(rendered) == len(views)
+    for c2w, view in zip(rendered, views):
+        torch.testing.assert_close(c2w, poses[view])
+    with pytest.raises(ValueError, match="mapper.mesh_view_stride"):
+        NeRFMapperConfig(mesh_view_stride=0)
