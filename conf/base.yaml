@@ -22,6 +22,6 @@ eval:
   protocols: [train_views, held_out, novel_views]   # novel_views where the dataset has them (synthetic)
   held_out_stride: 5
   schedule_views: 4
-  schedule_pixel_stride: 1  # the evaluations during the run score every this-many-th pixel (the final one all)
+  schedule_pixel_stride: 3  # the evaluations during the run score every this-many-th pixel (the final one all)
   mesh_metrics: true        # mesh the map at the end and score it against the dataset's mesh, when it has one
   mesh_resolution: 256

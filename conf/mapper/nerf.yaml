@@ -43,4 +43,4 @@ render_chunk: 4096
 render_skip_alpha: 1.0e-3     # renders skip cells of a density snapshot below this opacity per sample (0 = off)
 render_grid_resolution: 64
 min_opacity: 0.05
-mesh_view_stride: 1         # the mesh fuses the renders of every this-many-th keyframe (and the last)
+mesh_view_stride: 3         # the mesh fuses the renders of every this-many-th keyframe (and the last)

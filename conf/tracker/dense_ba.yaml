@@ -20,7 +20,7 @@ init_min_parallax_deg: 1.0
 init_max_flow_px: 12.0  # still not started this far from the first keyframe: restart from here
 init_min_consistent: 0.5   # ... or when less than half of the flow passes the forward-backward check
 lost_min_consistent: 0.5   # once tracking: a keyframe candidate with less than half passing is lost (not added)
-init_estimator: ransac  # essential matrix by RANSAC (0.5 px inliers) or lmeds (no threshold)
+init_estimator: lmeds   # essential matrix by RANSAC (0.5 px inliers) or lmeds (no threshold)
 init_top_fraction: 0.3  # essential matrix from the 30 % most confident flow vectors
 init_subsets: 4         # ... checked on 4 disjoint random subsets of them:
 init_max_disagreement_deg: 30.0   # each subset's translation within 30 deg of the whole's, or wait
@@ -35,7 +35,7 @@ ba:
   tolerance: 1.0e-3     # stop once a step gains less than 0.1 % of the cost
 flow:
   preset: medium        # DIS preset: ultrafast, fast, medium
-  finest_scale: -1      # -1 keeps the preset's
+  finest_scale: 0       # -1 keeps the preset's
   max_width: 320        # flow computed on images at most this wide
   fb_sigma_px: 0.5
   texture_tau: 0.12

@@ -79,7 +79,7 @@ class EvalConfig:
     schedule_views: int = 4
     """Views per protocol in the evaluations during the run (convergence curves); cheaper than the
     final one, evenly spread."""
-    schedule_pixel_stride: int = 1
+    schedule_pixel_stride: int = 3
     """The evaluations during the run score every this-many-th pixel in each direction of each view
     (a render costs its pixels; :meth:`~nerfslam.geometry.camera.Intrinsics.subsampled`): the
     convergence curves' PSNR and Depth L1 are then estimates over a regular pixel sample, and their

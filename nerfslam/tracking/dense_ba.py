@@ -151,7 +151,7 @@ class DenseBAConfig(ComponentConfig):
     logged.  Measured on the ten benchmark scenes and the TUM clip, a keyframe's flow from its
     newest neighbour passed on 0.74 of the pixels at least (attic; medians 0.91-0.97), so the check
     never fired there; 0 turns it off."""
-    init_estimator: str = "ransac"
+    init_estimator: str = "lmeds"
     """How the two-view start fits the essential matrix: ``ransac`` (OpenCV's, inliers within 0.5 BA
     pixels) or ``lmeds`` (least median of squares, no inlier threshold).  The start's flow is often
     precise to a few hundredths of a pixel while its baseline is small, so that every essential

@@ -35,7 +35,7 @@ class FlowConfig:
 
     preset: str = "medium"
     """DIS preset: ``ultrafast``, ``fast`` or ``medium``."""
-    finest_scale: int = -1
+    finest_scale: int = 0
     """Finest pyramid level DIS refines for the BA's flow pairs (0 = full resolution); -1 keeps the
     preset's (``medium``: 1, half resolution).  The per-frame keyframe test, which needs only the
     mean flow, always keeps the preset's.  At 0, with ``tracker.init_estimator: lmeds`` (which the

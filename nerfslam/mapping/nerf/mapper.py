@@ -151,7 +151,7 @@ class NeRFMapperConfig(ComponentConfig):
     """Cells per axis of that snapshot."""
     min_opacity: float = 0.05
     """Rendered depth is NaN where the accumulated opacity is below this."""
-    mesh_view_stride: int = 1
+    mesh_view_stride: int = 3
     """:meth:`NeRFMapper.mesh` fuses the renders of every this-many-th keyframe (and the last): the
     keyframes are spaced by image motion, so a stride keeps the views' overlap whatever the scene's
     size, and the renders are copies of one field, so a surface needs one view, not its every
