@@ -93,8 +93,9 @@ class DenseBAConfig(ComponentConfig):
     1`` (as many edges as the default) lowered the ATE on 9 of the 10 benchmark scenes (library
     5.81 -> 4.85 cm, attic 3.27 -> 2.29; workshop 1.60 -> 1.69 and the TUM clip 0.67 -> 0.72 got
     worse) and the mean depth error on 9 (lounge 94 -> 19 cm; kitchen 26.8 -> 29.4 got worse) at
-    about the same frames/s; ``seeded_neighbors: 2`` more so, at about 25 % fewer frames/s.  The default
-    stays 0 until the committed results are regenerated with it (every tracked run changes)."""
+    about the same frames/s; ``seeded_neighbors: 2`` more so, at about 25 % fewer frames/s.  Those
+    figures are with half-resolution flow (``flow.finest_scale: -1``); with the full-resolution
+    default it is unmeasured, so the default stays 0."""
     fill_smoothness: float = 0.0
     """Edge-aware fill of the packets' depths where the flow measured little, after the BA
     (:mod:`nerfslam.tracking.depth_fill`): the smoothness weight over the median information; 0
@@ -103,8 +104,8 @@ class DenseBAConfig(ComponentConfig):
     thread) the mean depth error fell on all 10 benchmark scenes (diorama 15.9 -> 14.0 cm, lounge
     94.1 -> 24.0, kitchen 26.8 -> 20.7, gallery 34.0 -> 27.6) and ``within_1sigma`` rose on all 10
     (diorama 0.66 -> 0.73, library 0.29 -> 0.35); the TUM clip's got worse (median 36.7 -> 44.7
-    cm), and the tracker made 26-34 % fewer frames/s (diorama 17.9 -> 13.2).  The default stays 0
-    until the committed results are regenerated with it."""
+    cm), and the tracker made 26-34 % fewer frames/s (diorama 17.9 -> 13.2).  Those figures are with
+    half-resolution flow; with the full-resolution default it is unmeasured, so the default stays 0."""
     global_ba: bool = True
     """At the end of the sequence, one BA over every keyframe (those that left the window are kept,
     with their depths and edges) and over loop edges between keyframes that never shared a window
@@ -160,7 +161,8 @@ class DenseBAConfig(ComponentConfig):
     off at 4.7 and 7.8 cm baselines (LMedS 0.2-1.2 deg), a start that its subsets confirmed and whose
     error the fixed start keyframes kept (ATE 7.7 cm against 1.6; 1.04 with ``lmeds``).  With the
     default half-resolution flow ``lmeds`` alone is no better (ATE higher on gallery, kitchen,
-    library; lower on attic, studio, lounge).  ``ransac`` is what runs before it computed."""
+    library; lower on attic, studio, lounge), so it is the default together with full-resolution
+    flow.  ``ransac`` is what runs before it computed."""
     init_top_fraction: float = 0.3
     """The essential matrix is estimated from this fraction of pixels with the most confident flow."""
     init_subsets: int = 4

@@ -46,8 +46,7 @@ class FlowConfig:
     22.8 -> 14.9 cm; kitchen 20.0 -> 19.9); on diorama a NeRF (350 steps) on its depths reached
     9.50 cm Depth L1 weighted and 10.63 raw (11.27 and 11.59 before).  It costs tracking speed:
     diorama 8.2-8.7 frames/s against 10.0-12.0 on one core, TUM 12.7 against 20.1 (a full-resolution
-    DIS call takes 4x the half-resolution one).  The default stays -1 until the committed results
-    are regenerated with it (every tracked run changes)."""
+    DIS call takes 4x the half-resolution one).  -1 is what the runs before it computed."""
     max_width: int = 320
     """Images wider than this are downscaled before the flow is computed."""
     fb_sigma_px: float = 0.5
