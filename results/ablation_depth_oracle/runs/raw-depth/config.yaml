@@ -89,6 +89,7 @@ mapper:
   render_skip_alpha: 0.001
   render_grid_resolution: 64
   min_opacity: 0.05
+  mesh_view_stride: 3
 trainer:
   mode: offline
   max_steps: 100000
@@ -109,6 +110,7 @@ eval:
   held_out_stride: 5
   max_views: 8
   schedule_views: 2
+  schedule_pixel_stride: 3
   mesh_metrics: true
   mesh_resolution: 256
 log:

@@ -72,6 +72,7 @@ eval:
   held_out_stride: 10
   max_views: 10
   schedule_views: 4
+  schedule_pixel_stride: 3
   mesh_metrics: true
   mesh_resolution: 256
 log:

@@ -37,6 +37,8 @@ tracker:
   init_min_parallax_deg: 1.0
   init_max_flow_px: 12.0
   init_min_consistent: 0.5
+  lost_min_consistent: 0.5
+  init_estimator: lmeds
   init_top_fraction: 0.3
   init_subsets: 4
   init_max_disagreement_deg: 30.0
@@ -51,7 +53,7 @@ tracker:
     tolerance: 0.001
   flow:
     preset: medium
-    finest_scale: -1
+    finest_scale: 0
     max_width: 320
     fb_sigma_px: 0.5
     texture_tau: 0.12
@@ -85,6 +87,7 @@ eval:
   held_out_stride: 5
   max_views: 8
   schedule_views: 2
+  schedule_pixel_stride: 3
   mesh_metrics: true
   mesh_resolution: 256
 log:
