@@ -66,16 +66,19 @@ def test_run_folder_contents_and_hooks(experiment, tmp_path):
     assert all(float(a["Dt"]) <= float(b["Dt"]) for a, b in zip(rows, rows[1:]))
 
 
-def test_the_final_evaluation_does_not_render_again_what_the_last_scheduled_one_did(experiment, tmp_path, monkeypatch):
+@pytest.mark.parametrize("pixel_stride, final_renders", [(1, 4), (3, 12)])
+def test_the_final_evaluation_does_not_render_again_what_the_last_scheduled_one_did(experiment, tmp_path, monkeypatch,
+                                                                                   pixel_stride, final_renders):
     """The toy run evaluates at steps 5, 10, 15 and 20 (up to 4 train and 4 held-out views; 2
     keyframes by step 5) and then finally at step 20 (all 4 train and 8 held-out views): the map has
-    not changed since the last scheduled evaluation, so the final one renders only the 4 views that
-    one did not (it rendered 12 more before)."""
+    not changed since the last scheduled evaluation, so at the same pixel stride the final one
+    renders only the 4 views that one did not; scheduled renders on every third pixel are not the
+    final's full ones, so then it renders all 12."""
     calls = []
     render = toy_components.ToyMapper.render
     monkeypatch.setattr(toy_components.ToyMapper, "render", lambda self, *args: calls.append(self.steps) or render(self, *args))
-    run(load_experiment(experiment).runs[1], tmp_path / "out")
-    assert [calls.count(step) for step in (5, 10, 15, 20)] == [6, 8, 8, 8 + 4]
+    run(load_experiment(experiment, [f"eval.schedule_pixel_stride={pixel_stride}"]).runs[1], tmp_path / "out")
+    assert [calls.count(step) for step in (5, 10, 15, 20)] == [6, 8, 8, 8 + final_renders]
 
 
 def test_same_config_same_metrics(experiment, tmp_path):

@@ -124,7 +124,8 @@ def test_views_of_an_unchanged_map_are_rendered_once():
     rendered all; another state renders everything again, a moved pose its views, no state everything."""
     world = world_poses(20, seed=0)
     sequence = WallSequence(world, WallSequence(world_poses(6, seed=1)))
-    config = EvalConfig(protocols=["train_views", "held_out", "novel_views"], held_out_stride=1, max_views=4, schedule_views=2)
+    config = EvalConfig(protocols=["train_views", "held_out", "novel_views"], held_out_stride=1, max_views=4, schedule_views=2,
+                        schedule_pixel_stride=1)  # only full renders are shared (and MapOfWall renders full size)
     mapper = CountingMap([0, 3, 6, 9, 12, 15, 18], world)
 
     def renders_of(evaluator, **kwargs):

@@ -10,6 +10,7 @@ import torch
 from nerfslam.config.registry import build, lookup
 from nerfslam.geometry.lie import se3_exp
 from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize
+from nerfslam.tracking.flow import FlowConfig
 from synthetic_ba import dense_hessian, make_problem, planes_sequence
 
 
@@ -433,14 +434,17 @@ def test_global_ba_sends_every_keyframe_with_loop_edges_a_window_apart(short_seq
     every keyframe, with the poses the trajectory reports.  The edges finish() adds go from each
     keyframe to at most loop_edges keyframes at least a window before it, each of which sees at
     least min_overlap of its pixels (at 1.0 none does on this sliding camera); with them the
-    trajectory is closer to the truth than the window BA's."""
+    trajectory is closer to the truth than the window BA's (with the half-resolution flow and RANSAC
+    start this sequence was built for: with full-resolution flow the window BA's ATE on it is
+    already 0.25 cm, and the global BA's is within 3 % of it)."""
     from nerfslam.eval.metrics import ate_rmse, trajectory_length
 
     intrinsics, frames = short_sequence
     gt = lambda ids: torch.from_numpy(np.stack([frames[int(i)].c2w[:3, 3] for i in ids]))
     runs = {}
     for global_ba in (False, True):
-        config = lookup("tracker", "dense_ba").config_cls(window=4, global_ba=global_ba, loop_edges=1, loop_min_overlap=min_overlap)
+        config = lookup("tracker", "dense_ba").config_cls(window=4, global_ba=global_ba, loop_edges=1, loop_min_overlap=min_overlap,
+                                                          init_estimator="ransac", flow=FlowConfig(finest_scale=-1))
         tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
         windowed = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None]
         edges_before = set(tracker.edges)
