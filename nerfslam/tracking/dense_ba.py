@@ -159,10 +159,10 @@ class DenseBAConfig(ComponentConfig):
     matrix of a wide family fits all of it within 0.5 pixel and RANSAC returns any of them:
     bedroom at full-resolution DIS (``flow.finest_scale: 0``) gave translation directions 96-102 deg
     off at 4.7 and 7.8 cm baselines (LMedS 0.2-1.2 deg), a start that its subsets confirmed and whose
-    error the fixed start keyframes kept (ATE 7.7 cm against 1.6; 1.04 with ``lmeds``).  With the
-    default half-resolution flow ``lmeds`` alone is no better (ATE higher on gallery, kitchen,
-    library; lower on attic, studio, lounge), so it is the default together with full-resolution
-    flow.  ``ransac`` is what runs before it computed."""
+    error the fixed start keyframes kept (ATE 7.7 cm against 1.6; 1.04 with ``lmeds``).  With
+    half-resolution flow (``flow.finest_scale: -1``) ``lmeds`` alone is no better (ATE higher on
+    gallery, kitchen, library; lower on attic, studio, lounge), so it is the default together with
+    full-resolution flow.  ``ransac`` is what runs before it computed."""
     init_top_fraction: float = 0.3
     """The essential matrix is estimated from this fraction of pixels with the most confident flow."""
     init_subsets: int = 4

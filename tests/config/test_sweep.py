@@ -1,6 +1,7 @@
 """Sweep expansion: variants x grid, run ids, labels, differences."""
 
 import dataclasses
+import json
 import textwrap
 from pathlib import Path
 
@@ -81,12 +82,12 @@ def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, old, 
     """tracker.seeded_neighbors, fill_smoothness, global_ba and init_estimator came after finished
     runs: at the value that computes what those runs did (0, 0.0, False, ransac) a config keeps the hash it had without the key,
     pinned here by a hash recorded by a real run; any other value is a new run.  The run is set back
-    to every later key's old value (the defaults have moved on since)."""
-    from nerfslam.config.sweep import config_hash
+    to every later key's old value, and the flow to the half-resolution it had then (the defaults
+    have moved on since)."""
+    from nerfslam.config.sweep import _HASHED_UNLESS, config_hash
 
-    experiment = load_experiment(REPO / "conf" / "online.yaml", [
-        "tracker.global_ba=false", "tracker.init_estimator=ransac", "tracker.flow.finest_scale=-1",
-        "mapper.mesh_view_stride=1", "eval.schedule_pixel_stride=1"])
+    old_values = [f"{k}={json.dumps(v)}" for k, v in _HASHED_UNLESS.items()]
+    experiment = load_experiment(REPO / "conf" / "online.yaml", [*old_values, "tracker.flow.finest_scale=-1"])
     base = next(r for r in experiment.runs if r.run_id == "offline__scene-diorama").config
     assert getattr(base.tracker, key) == old
     changed = dataclasses.replace(base, tracker=dataclasses.replace(base.tracker, **{key: value}))

@@ -10,8 +10,7 @@ import torch
 from nerfslam.config.registry import build, lookup
 from nerfslam.geometry.lie import se3_exp
 from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize
-from nerfslam.tracking.flow import FlowConfig
-from synthetic_ba import dense_hessian, make_problem, planes_sequence
+from synthetic_ba import BUILT_FOR, dense_hessian, make_problem, planes_sequence
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -444,7 +443,7 @@ def test_global_ba_sends_every_keyframe_with_loop_edges_a_window_apart(short_seq
     runs = {}
     for global_ba in (False, True):
         config = lookup("tracker", "dense_ba").config_cls(window=4, global_ba=global_ba, loop_edges=1, loop_min_overlap=min_overlap,
-                                                          init_estimator="ransac", flow=FlowConfig(finest_scale=-1))
+                                                          **BUILT_FOR)
         tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
         windowed = [p for p in (tracker.track(f.observation()) for f in frames) if p is not None]
         edges_before = set(tracker.edges)

@@ -12,8 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from nerfslam.config.registry import build, lookup
 from nerfslam.eval.metrics import ate_rmse, trajectory_length
-from nerfslam.tracking.flow import FlowConfig
-from synthetic_ba import camera, planes_frames
+from synthetic_ba import BUILT_FOR, camera, planes_frames
 
 TUM_CLIP = Path(__file__).resolve().parents[3] / "shared" / "data" / "tum_fr3_teddy"
 
@@ -102,7 +101,6 @@ def test_a_cut_in_the_middle_loses_tracking_adds_no_keyframe_and_tracking_recove
     (LMedS, full resolution) the keyframes land at frames 0 and 9, the last cut frame passes the
     check against keyframe 9 and becomes a keyframe, and the returning view is lost against it
     (a gap of the check, which compares each candidate with the newest keyframe only)."""
-    before = dict(init_estimator="ransac", flow=FlowConfig(finest_scale=-1))
     poses = [camera([0.0, 0.01 * k, 0.0], [-0.5 + 0.04 * k, 0.1 * np.sin(k / 5), 0.01 * k]) for k in range(26)]
     intrinsics, frames = planes_frames(poses)
     _, cut = planes_frames([camera([0.0, 0.72 + 0.01 * i, 0.0], [0.28 + 0.04 * i, 0.0, 0.12]) for i in range(6)])
@@ -110,13 +108,13 @@ def test_a_cut_in_the_middle_loses_tracking_adds_no_keyframe_and_tracking_recove
         [dataclasses.replace(f, index=f.index + 6) for f in frames[13:]]
     gt = np.stack([f.c2w for f in frames])
     with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
-        tracker, _ = track(intrinsics, frames, **before)
+        tracker, _ = track(intrinsics, frames, **BUILT_FOR)
     ids = tracker.trajectory()[0].tolist()
     assert not any(13 <= i < 19 for i in ids) and max(ids) >= 25
     assert "tracking lost at frame 1" in caplog.text and "tracking recovered at frame" in caplog.text
     worst_deg, ate, length = mirror_and_ate(tracker, gt)
     assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
-    unchecked, _ = track(intrinsics, frames, lost_min_consistent=0.0, **before)
+    unchecked, _ = track(intrinsics, frames, lost_min_consistent=0.0, **BUILT_FOR)
     worst_deg, ate, length = mirror_and_ate(unchecked, gt)
     assert any(13 <= i < 19 for i in unchecked.trajectory()[0].tolist())
     assert worst_deg > MIRRORED_DEG or ate > 0.03 * length
