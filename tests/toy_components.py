@@ -7,6 +7,7 @@ mapper whose render improves with steps lets the tests see convergence in metric
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from pathlib import Path
 import time
@@ -20,6 +21,8 @@ from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame, KeyframePacket, Render
 
 WALL_Z = 2.0
+PROCESS_MARK = "NERFSLAM_TOY_MARK"
+"""An environment variable the toy mapper records in ``process.json`` beside its map."""
 
 THREE_VARIANT_SWEEP = """
 name: {name}
@@ -214,6 +217,8 @@ class ToyMapper:
 
     def save(self, run_dir) -> None:
         torch.save(self.estimate, run_dir / "toy_map.pt")
+        # Where the run's process ran and what it saw (the launcher tests).
+        (run_dir / "process.json").write_text(json.dumps({"cwd": os.getcwd(), "mark": os.environ.get(PROCESS_MARK)}))
 
 
 @dataclasses.dataclass

@@ -2,7 +2,8 @@
 
 - ``local``: each run in a fresh process (``jobs`` at a time, each on its :func:`share_of_cores`),
   so that a crash, a leak or a segfault in one run cannot take its siblings down and each run's peak
-  memory is its own; ``jobs=0`` runs in this process instead (for debuggers).
+  memory is its own; ``jobs=0`` runs in this process instead (for debuggers).  On Linux the processes
+  are forks of a fork server that imported what a run needs once (:func:`run_processes`).
 - ``submitit``: one job per run through submitit (SLURM, or its local executor).
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import multiprocessing
+import os
 import signal
 import sys
 import time
@@ -19,6 +21,7 @@ from pathlib import Path
 import torch
 
 from nerfslam.atomic import atomic_write
+from nerfslam.config.registry import BUILTIN_MODULES
 from nerfslam.config.sweep import RunSpec
 from nerfslam.engine import run_folder
 from nerfslam.engine.run import run, set_threads
@@ -56,8 +59,29 @@ def share_of_cores(jobs: int) -> int:
     return max(1, available_cores() // jobs) if jobs > 1 else 0
 
 
-def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int) -> None:
+def run_processes() -> multiprocessing.context.BaseContext:
+    """Where run processes come from.  Linux: a fork server (started by the first launch, alive as
+    long as this process) that imported this module, every built-in component, the mesh metrics and
+    ``torch._dynamo`` (which torch.optim imports on a process's first optimizer) once, so that a run
+    starts in milliseconds instead of the ~7 s these imports take in a fresh interpreter (2 cores).
+    The server runs no computation, so its forks are as clean as spawned processes.  Elsewhere
+    spawned interpreters: macOS's system libraries are unsafe to fork, Windows cannot."""
+    if not sys.platform.startswith("linux"):
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([__name__, "nerfslam.eval.mesh_metrics", "torch._dynamo", *BUILTIN_MODULES])
+    return context
+
+
+def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int, cwd: str,
+           environ: dict[str, str]) -> None:
     die_with_parent()
+    # A fork server's child starts in the folder and environment the server started with (those of
+    # this process's first launch): take the launching process's current ones, as a spawned process
+    # would (relative dataset paths, a forced SIMD path).
+    os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(environ)
     set_threads(threads)
     try:
         run(spec, run_dir, index, count)
@@ -110,7 +134,7 @@ def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcom
             except Exception:
                 outcomes.append(_outcome(spec, run_dir, 1))
         return outcomes
-    context = multiprocessing.get_context("spawn")
+    context = run_processes()
     pending = list(enumerate(runs))
     active: list[tuple[multiprocessing.Process, RunSpec, Path]] = []
     done: dict[str, Outcome] = {}
@@ -118,7 +142,8 @@ def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcom
         while pending or active:
             while pending and len(active) < jobs:
                 index, (spec, run_dir) = pending.pop(0)
-                process = context.Process(target=_child, args=(spec, run_dir, index, count, share_of_cores(jobs)),
+                process = context.Process(target=_child, args=(spec, run_dir, index, count, share_of_cores(jobs),
+                                                                   os.getcwd(), dict(os.environ)),
                                           name=spec.run_id)
                 process.start()
                 active.append((process, spec, run_dir))

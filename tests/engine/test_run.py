@@ -117,6 +117,19 @@ def test_parallel_runs_share_the_cores(experiment, tmp_path):
     assert used == {max(1, torch.get_num_threads() // 2)}
 
 
+def test_a_run_process_starts_in_the_launching_processs_folder_and_environment(experiment, tmp_path, monkeypatch):
+    """Run processes are forks of a server that imports once (Linux): each must still see the folder
+    and environment of its launch, not those of the server's start (the first sweep of a session)."""
+    exp = load_experiment(experiment)
+    for mark in ("first", "second"):
+        (tmp_path / mark).mkdir()
+        monkeypatch.chdir(tmp_path / mark)
+        monkeypatch.setenv(toy_components.PROCESS_MARK, mark)
+        run_experiment(exp, tmp_path / mark / "out", jobs=1, patterns=["fast"], echo=lambda *_: None)
+        seen = json.loads((tmp_path / mark / "out" / "runs" / "fast" / "process.json").read_text())
+        assert seen == {"cwd": str(tmp_path / mark), "mark": mark}
+
+
 def test_rerun_skips_finished_and_force_reruns(experiment, tmp_path):
     exp = load_experiment(experiment)
     out = tmp_path / "out"
