@@ -113,6 +113,21 @@ def project(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, ed
     return project_edges(poses, inv_depth, rays, edges, intr).uv.transpose(1, 2)
 
 
+def median_residual(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges,
+                    intr: Intrinsics) -> float:
+    """The confidence-weighted median of the flow residual norms ``|target - uv|`` of ``edges``
+    (arguments as :func:`project_edges`), BA pixels: how well the poses and depths explain the flow
+    (0 when nothing is observed)."""
+    proj = project_edges(poses, inv_depth, rays, edges, intr)
+    norm = (edges.targets.to(proj.uv.dtype).transpose(1, 2) - proj.uv).norm(dim=1).flatten()
+    weight = (edges.weights.to(norm.dtype) * proj.valid).flatten()
+    if not bool((weight > 0).any()):
+        return 0.0
+    order = norm.argsort()
+    cumulative = weight[order].cumsum(0)
+    return float(norm[order][int(torch.searchsorted(cumulative, 0.5 * cumulative[-1]))])
+
+
 def _residuals(edges: Edges, proj: Projection, huber: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Flow residuals ``target - uv`` ``(E, 2, n)`` (0 where a target has no weight), their IRLS
     weights ``(E, n)`` (confidence times Huber; 0 behind the camera) and robust costs ``(E, n)``."""

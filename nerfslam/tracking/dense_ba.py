@@ -8,8 +8,10 @@ can mirror the whole trajectory), with the scale set so that the first keyframe'
 (a pixel whose flow informs its depth less than the BA's depth prior starts at that median); each later
 keyframe starts at the previous keyframe's pose, refined by motion-only BA against the window's
 depths, with its depths propagated from the previous keyframe through the flow.  A candidate whose
-flow from the newest keyframe mostly fails the forward-backward check is not added: tracking is
-lost until a frame matches that keyframe again (``lost_min_consistent``).  Then the window
+flow from the newest keyframe mostly fails the forward-backward check is placed against an older
+keyframe of the window that it matches instead (one tried per candidate; with
+``lost_max_residual_px`` set, which also rejects a candidate whose flow the motion-only BA leaves
+unexplained), or not added: tracking is lost until a frame passes again.  Then the window
 (at most ``window`` keyframes, each linked by flow edges both ways to its ``neighbors`` predecessors,
 and to ``seeded_neighbors`` before those by flow that DIS refines from the flow the current poses and
 depths predict) is bundle-adjusted with its oldest ``fixed_keyframes`` poses fixed (while the window is short,
@@ -55,7 +57,7 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
 from nerfslam.interfaces import Frame, KeyframePacket
-from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, project_edges
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, median_residual, project_edges
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.depth_fill import fill_inverse_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair
@@ -147,11 +149,23 @@ class DenseBAConfig(ComponentConfig):
     """Once tracking, a keyframe candidate whose flow from the newest keyframe passes the
     forward-backward check on fewer than this share of the pixels is not added: DIS has lost track
     (a cut, a blurred or covered view, a jump), and a keyframe on its flow would pull the window's
-    poses and depths into garbage.  Tracking is lost until a later frame's flow from the same
-    keyframe passes again (the camera is back where the map is); lost frames add nothing and are
-    logged.  Measured on the ten benchmark scenes and the TUM clip, a keyframe's flow from its
-    newest neighbour passed on 0.74 of the pixels at least (attic; medians 0.91-0.97), so the check
-    never fired there; 0 turns it off."""
+    poses and depths into garbage.  With ``lost_max_residual_px`` set, such a candidate is matched
+    against one older keyframe of the window too (in turn from the newest down, one per candidate)
+    and placed against it if that flow passes both checks: the camera may be back at a part of the
+    map that the newest keyframe does not see.  Tracking is lost until a later frame passes (the
+    camera is back where the map is); lost frames add nothing and are logged.  Measured on the ten benchmark
+    scenes and the TUM clip, a keyframe's flow from its newest neighbour passed on 0.74 of the
+    pixels at least (attic; medians 0.91-0.97), so the check never fired there; 0 turns it off."""
+    lost_max_residual_px: float = 0.0
+    """When set, nor is one that, placed by motion-only BA against the window's depths, leaves its
+    flow unexplained: a confidence-weighted median residual above this (BA pixels); and a lost
+    candidate is re-localised against the window's older keyframes (above).  The forward-backward
+    check passes a consistent but wrong flow (DIS matching a jump to the wrong surfaces), which no
+    rigid motion explains: on the toy jumps of the tests such keyframes left 1.0-3.6 px, and 0.5
+    separates them.  Off (0) by default because no fixed value holds on real video: the true
+    keyframes of the ten benchmark scenes left at most 0.02-0.12 px, but those of the TUM clip up to
+    0.35 px (0.43 at every 2nd or 4th frame, 3.0 at every 7th), so 0.5 has no margin there and a
+    level relative to the sequence's own residuals is the next step."""
     init_estimator: str = "lmeds"
     """How the two-view start fits the essential matrix: ``ransac`` (OpenCV's, inliers within 0.5 BA
     pixels) or ``lmeds`` (least median of squares, no inlier threshold).  The start's flow is often
@@ -189,11 +203,12 @@ class DenseBAConfig(ComponentConfig):
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
                         ("init_estimator", self.init_estimator in _ESTIMATORS),
                         ("init_min_consistent", 0 <= self.init_min_consistent <= 1),
-                        ("lost_min_consistent", 0 <= self.lost_min_consistent <= 1)):
+                        ("lost_min_consistent", 0 <= self.lost_min_consistent <= 1),
+                        ("lost_max_residual_px", self.lost_max_residual_px >= 0)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
                                   "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], neighbors >= 1, init_subsets >= 0, "
-                                  f"init_max_disagreement_deg in (0, 180], init_estimator in {sorted(_ESTIMATORS)}, init_min_consistent and lost_min_consistent in [0, 1])")
+                                  f"init_max_disagreement_deg in (0, 180], init_estimator in {sorted(_ESTIMATORS)}, init_min_consistent and lost_min_consistent in [0, 1], lost_max_residual_px >= 0)")
 
 
 @dataclasses.dataclass
@@ -249,6 +264,7 @@ class DenseBATracker:
         self.initialized = False
         self._fresh = False  # the newest keyframe has not been through a window BA yet
         self._lost_since: int | None = None  # the first lost frame while tracking is lost
+        self._lost_tries = 0  # older keyframes tried since then (see _anchor)
         self._history: dict[int, torch.Tensor] = {}
         # With global_ba: keyframes that left the window, their last poses (4, 4) and inverse depths (n,).
         self._retired: list[tuple[_BAKeyframe, torch.Tensor, torch.Tensor]] = []
@@ -498,31 +514,42 @@ class DenseBATracker:
         self._store_pair(a.frame_id, b.frame_id, pair)
 
     def _add_keyframe(self, keyframe: _BAKeyframe) -> bool:
-        """Append a keyframe (flow edges, motion-only pose, propagated depth) and drop the oldest
-        beyond the window; False, with nothing changed, while tracking is lost (see
-        ``lost_min_consistent``)."""
-        previous = self.keyframes[-self.config.neighbors :]
-        newest = self.flow.pair(previous[-1].flow_image, keyframe.flow_image)
-        if not self._on_track(newest, previous[-1].frame_id, keyframe.frame_id):
+        """Append a keyframe (flow edges to its anchor, see :meth:`_anchor`, and the anchor's
+        ``neighbors - 1`` predecessors; motion-only pose from the anchor's; depth propagated from
+        it) and drop the oldest beyond the window; False, with nothing changed, while tracking is
+        lost (see ``lost_min_consistent`` and ``lost_max_residual_px``)."""
+        found = self._anchor(keyframe)
+        if found is None:
             return False
-        for other in previous[:-1]:
+        anchor, pair = found
+        previous = self.keyframes[max(0, anchor + 1 - self.config.neighbors) : anchor]
+        for other in previous:
             self._store_pair(other.frame_id, keyframe.frame_id, self.flow.pair(other.flow_image, keyframe.flow_image))
-        self._store_pair(previous[-1].frame_id, keyframe.frame_id, newest)
+        self._store_pair(self.keyframes[anchor].frame_id, keyframe.frame_id, pair)
         self.keyframes.append(keyframe)
-        self.poses = torch.cat([self.poses, self.poses[-1:]])
-        self.inv_depth = torch.cat([self.inv_depth, self.inv_depth[-1:]])
+        self.poses = torch.cat([self.poses, self.poses[anchor : anchor + 1]])
+        self.inv_depth = torch.cat([self.inv_depth, self.inv_depth[anchor : anchor + 1]])
         new = len(self.keyframes) - 1
         if self.known_poses is not None:
             self.poses[new] = self._known_pose(keyframe.frame_id)
         else:
             fixed = torch.ones(new + 1, dtype=torch.bool, device=self.device)
             fixed[new] = False
+            into_new = self._window_edges(lambda s, d: d == new)
             result = bundle_adjust(
-                self.poses, self.inv_depth, self.rays, self._window_edges(lambda s, d: d == new),
-                self.ba_intrinsics, Gauge(fixed, None, 0.0), self.config.ba, self.config.motion_iterations, poses_only=True,
+                self.poses, self.inv_depth, self.rays, into_new, self.ba_intrinsics, Gauge(fixed, None, 0.0),
+                self.config.ba, self.config.motion_iterations, poses_only=True,
             )
+            limit = self.config.lost_max_residual_px
+            residual = median_residual(result.poses, self.inv_depth, self.rays, into_new, self.ba_intrinsics) if limit else 0.0
+            if residual > limit:
+                self._withdraw(keyframe)
+                self._lose(keyframe.frame_id, f"placed against keyframe {self.keyframes[anchor].frame_id}, its "
+                           f"flow is explained to {residual:.2f} px at the median (tracker.lost_max_residual_px: {limit:.2f})")
+                return False
             self.poses = result.poses
-        self.inv_depth[new] = self._propagate_depth(new, new - 1)
+        self._recovered(keyframe.frame_id, anchor)
+        self.inv_depth[new] = self._propagate_depth(new, anchor)
         self._fresh = True
         if len(self.keyframes) > self.config.window:
             dropped = self.keyframes.pop(0)
@@ -532,29 +559,53 @@ class DenseBATracker:
             else:
                 self.edges = {e: v for e, v in self.edges.items() if dropped.frame_id not in e}
             self.poses, self.inv_depth = self.poses[1:], self.inv_depth[1:]
-            new -= 1
-        nearest = new - 1 - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
+            new, anchor = new - 1, anchor - 1
+        nearest = anchor - self.config.neighbors  # the seeded_neighbors before the neighbors, nearest first
         for old in range(nearest, max(nearest - self.config.seeded_neighbors, -1), -1):
             self._store_seeded_pair(old, new)
         return True
 
-    def _on_track(self, pair: FlowPair, keyframe_id: int, frame_id: int) -> bool:
-        """Whether the flow ``pair`` from the newest keyframe to a keyframe candidate passes its
-        forward-backward check on ``lost_min_consistent`` of the pixels; logs where tracking is
-        lost and where it recovers."""
+    def _withdraw(self, keyframe: _BAKeyframe) -> None:
+        """Undo the appending of ``keyframe``, the newest, and of its edges."""
+        self.keyframes.pop()
+        self.poses, self.inv_depth = self.poses[:-1], self.inv_depth[:-1]
+        self.edges = {e: v for e, v in self.edges.items() if keyframe.frame_id not in e}
+
+    def _anchor(self, keyframe: _BAKeyframe) -> tuple[int, FlowPair] | None:
+        """The window keyframe a candidate is placed against, and their flow pair: the newest, when
+        that flow passes its forward-backward check on ``lost_min_consistent`` of the pixels; when it
+        does not, one older window keyframe per candidate, in turn from the newest down, re-localises
+        (the camera may be back at a part of the map that the newest keyframe does not see); None
+        while neither passes."""
+        newest = len(self.keyframes) - 1
+        pair = self.flow.pair(self.keyframes[newest].flow_image, keyframe.flow_image)
         consistent = pair.consistent_share()
-        on_track = consistent >= self.config.lost_min_consistent
-        if not on_track and self._lost_since is None:
-            self._lost_since = frame_id
-            log.warning("tracking lost at frame %d: the flow from keyframe %d passes its forward-backward check "
-                        "on %.0f %% of the pixels (tracker.lost_min_consistent: %.0f %%); later frames are matched "
-                        "against that keyframe until one passes", frame_id, keyframe_id, 100 * consistent,
-                        100 * self.config.lost_min_consistent)
-        elif on_track and self._lost_since is not None:
-            log.warning("tracking recovered at frame %d (lost since frame %d; those frames add no keyframe)",
-                        frame_id, self._lost_since)
+        if consistent >= self.config.lost_min_consistent:
+            return newest, pair
+        self._lose(keyframe.frame_id, f"the flow from keyframe {self.keyframes[newest].frame_id} passes its "
+                   f"forward-backward check on {100 * consistent:.0f} % of the pixels (tracker.lost_min_consistent: "
+                   f"{100 * self.config.lost_min_consistent:.0f} %)")
+        if newest == 0 or self.config.lost_max_residual_px <= 0:  # an older keyframe's flow can pass by a wrong match
+            return None
+        older = newest - 1 - self._lost_tries % newest
+        self._lost_tries += 1
+        pair = self.flow.pair(self.keyframes[older].flow_image, keyframe.flow_image)
+        return (older, pair) if pair.consistent_share() >= self.config.lost_min_consistent else None
+
+    def _lose(self, frame_id: int, why: str) -> None:
+        """Tracking is lost from frame ``frame_id`` on, if it was not already (logged once, with ``why``)."""
+        if self._lost_since is None:
+            self._lost_since, self._lost_tries = frame_id, 0
+            log.warning("tracking lost at frame %d: %s; later frames are matched against the newest keyframe%s "
+                        "until one passes", frame_id, why, " and, one per frame in turn, the older ones of the window"
+                        if self.config.lost_max_residual_px > 0 else "")
+
+    def _recovered(self, frame_id: int, anchor: int) -> None:
+        """Log a recovery, if tracking was lost, of frame ``frame_id`` against window keyframe ``anchor``."""
+        if self._lost_since is not None:
+            log.warning("tracking recovered at frame %d against keyframe %d (lost since frame %d; those frames "
+                        "add no keyframe)", frame_id, self.keyframes[anchor].frame_id, self._lost_since)
             self._lost_since = None
-        return on_track
 
     # ------------------------------------------------------------------ BA and packets
     def _adjust(self, iterations: int, frame_index: int) -> KeyframePacket:

@@ -9,7 +9,7 @@ import torch
 
 from nerfslam.config.registry import build, lookup
 from nerfslam.geometry.lie import se3_exp
-from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, linearize, median_residual
 from synthetic_ba import BUILT_FOR, dense_hessian, make_problem, planes_sequence
 
 
@@ -169,6 +169,21 @@ def test_motion_only_keeps_depths():
     result = bundle_adjust(start, inv_depth, rays, edges, intr, Gauge(fixed, None, 0.0), BAOptions(), 6, poses_only=True)
     assert torch.equal(result.inv_depth, inv_depth)
     assert torch.allclose(result.poses, poses, atol=1e-6)
+
+
+@pytest.mark.parametrize("moved_share, expected_px", [(0.0, 0.0), (0.3, 0.0), (0.7, 1.5), (1.0, 1.5)])
+def test_median_residual_is_the_confidence_weighted_median_of_the_flow_errors(moved_share, expected_px):
+    """Exact targets, then a share of the observed weight (whole edges, so the shares are exact)
+    moved 1.5 px: the weighted median is 0 until that share passes half, 1.5 px after."""
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=3, seed=1)
+    assert median_residual(poses, inv_depth, rays, edges, intr) == pytest.approx(0.0, abs=1e-9)
+    weights = edges.weights.clone()
+    weights[:] = weights[0:1]  # every edge observes the same pixels with the same weights
+    moved = round(moved_share * len(weights))
+    targets = edges.targets.clone()
+    targets[:moved, :, 0] += 1.5
+    value = median_residual(poses, inv_depth, rays, Edges(edges.ii, edges.jj, targets, weights), intr)
+    assert value == pytest.approx(expected_px, abs=1e-6)
 
 
 # ---------------------------------------------------------------------------------- the tracker
@@ -371,7 +386,8 @@ def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
 
 @pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5",
                                       "tracker.fixed_keyframes=0", "tracker.fill_smoothness=-1",
-                                      "tracker.loop_min_overlap=0", "tracker.loop_edges=-1"])
+                                      "tracker.loop_min_overlap=0", "tracker.loop_edges=-1",
+                                      "tracker.lost_max_residual_px=-1"])
 def test_bad_tracker_settings_fail_when_the_config_loads(override):
     """Before any run starts (so --dry-run catches them), naming the key."""
     from pathlib import Path

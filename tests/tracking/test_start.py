@@ -3,6 +3,7 @@ translation the flow determines, and the trajectory it then tracks is not mirror
 against rotation) or garbage; and what it does when the view stalls or cuts away mid-sequence."""
 
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -91,21 +92,25 @@ def test_a_frozen_camera_in_the_middle_adds_no_keyframe_and_keeps_the_track():
     assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
 
 
-def test_a_cut_in_the_middle_loses_tracking_adds_no_keyframe_and_tracking_recovers(caplog):
-    """Six frames of a view far from the path in the middle (a cut, a jump): the flow from the
-    newest keyframe to one of them is a keyframe's worth of motion but fails its forward-backward
-    check, so tracking is lost, they add no keyframe, and tracking picks up again when the view
-    returns.  With the check off, that frame becomes a keyframe and the trajectory is garbage.
-
-    Run with the RANSAC start and half-resolution flow the scene was built for: at the defaults
-    (LMedS, full resolution) the keyframes land at frames 0 and 9, the last cut frame passes the
-    check against keyframe 9 and becomes a keyframe, and the returning view is lost against it
-    (a gap of the check, which compares each candidate with the newest keyframe only)."""
+def cut_sequence():
+    """13 frames sliding along a path, 6 of a view far from it (a cut, a jump), the other 13."""
     poses = [camera([0.0, 0.01 * k, 0.0], [-0.5 + 0.04 * k, 0.1 * np.sin(k / 5), 0.01 * k]) for k in range(26)]
     intrinsics, frames = planes_frames(poses)
     _, cut = planes_frames([camera([0.0, 0.72 + 0.01 * i, 0.0], [0.28 + 0.04 * i, 0.0, 0.12]) for i in range(6)])
     frames = frames[:13] + [dataclasses.replace(f, index=13 + i) for i, f in enumerate(cut)] + \
         [dataclasses.replace(f, index=f.index + 6) for f in frames[13:]]
+    return intrinsics, frames
+
+
+def test_a_cut_in_the_middle_loses_tracking_adds_no_keyframe_and_tracking_recovers(caplog):
+    """Six frames of a view far from the path in the middle (a cut, a jump): the flow from the
+    newest keyframe to one of them is a keyframe's worth of motion but fails its forward-backward
+    check, so tracking is lost, they add no keyframe, and tracking picks up again when the view
+    returns.  With the checks off, that frame becomes a keyframe and the trajectory is garbage.
+
+    Run with the RANSAC start and half-resolution flow the scene was built for (at the defaults a
+    cut frame passes this check: the next test)."""
+    intrinsics, frames = cut_sequence()
     gt = np.stack([f.c2w for f in frames])
     with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
         tracker, _ = track(intrinsics, frames, **BUILT_FOR)
@@ -118,6 +123,45 @@ def test_a_cut_in_the_middle_loses_tracking_adds_no_keyframe_and_tracking_recove
     worst_deg, ate, length = mirror_and_ate(unchecked, gt)
     assert any(13 <= i < 19 for i in unchecked.trajectory()[0].tolist())
     assert worst_deg > MIRRORED_DEG or ate > 0.03 * length
+
+
+def test_a_jump_whose_flow_passes_the_check_but_no_motion_explains_is_not_placed(caplog):
+    """The cut with the residual check on (``lost_max_residual_px: 0.5``): the last cut frame's flow
+    from keyframe 9 passes the forward-backward check, but placed by motion-only BA the window's
+    depths explain it to 1.4 px at the median (true keyframes: 0.03-0.15 px), so it is not added,
+    and the track is that of the sequence without the cut.  Without the check (the default) it
+    becomes a keyframe and the trajectory is garbage (mirrored)."""
+    intrinsics, frames = cut_sequence()
+    gt = np.stack([f.c2w for f in frames])
+    with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
+        tracker, _ = track(intrinsics, frames, lost_max_residual_px=0.5)
+    ids = tracker.trajectory()[0].tolist()
+    assert not any(13 <= i < 19 for i in ids) and max(ids) >= 25
+    assert re.search(r"tracking lost at frame 1\d: placed against keyframe \d+, its flow is explained to", caplog.text)
+    assert "tracking recovered at frame" in caplog.text
+    worst_deg, ate, length = mirror_and_ate(tracker, gt)
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
+    unchecked, _ = track(intrinsics, frames)
+    worst_deg, ate, length = mirror_and_ate(unchecked, gt)
+    assert any(13 <= i < 19 for i in unchecked.trajectory()[0].tolist())
+    assert worst_deg > MIRRORED_DEG or ate > 0.03 * length
+
+
+def test_a_jump_back_along_the_path_relocalises_against_an_older_keyframe(caplog):
+    """With the residual check on: the camera slides 26 frames, then jumps back to its ninth pose
+    and slides again; the newest keyframe (25) does not explain the returning view, an older
+    keyframe of the window does, and tracking recovers against it well before the camera is back at
+    keyframe 25's view (frame 40)."""
+    poses = [camera([0.0, 0.01 * k, 0.0], [-0.5 + 0.04 * k, 0.1 * np.sin(k / 5), 0.01 * k]) for k in range(26)]
+    poses += poses[8:]
+    intrinsics, frames = planes_frames(poses)
+    with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
+        tracker, _ = track(intrinsics, frames, lost_max_residual_px=0.5)
+    recovered = re.search(r"tracking recovered at frame (\d+) against keyframe (\d+)", caplog.text)
+    assert recovered and int(recovered.group(1)) < 40 and int(recovered.group(2)) < 25
+    assert max(tracker.trajectory()[0].tolist()) > 40
+    worst_deg, ate, length = mirror_and_ate(tracker, np.stack(poses))
+    assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
 
 
 @pytest.mark.skipif(not TUM_CLIP.is_dir(), reason="the TUM fr3/teddy clip is not in ../shared/data")
