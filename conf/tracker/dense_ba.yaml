@@ -20,6 +20,7 @@ init_min_parallax_deg: 1.0
 init_max_flow_px: 12.0  # still not started this far from the first keyframe: restart from here
 init_min_consistent: 0.5   # ... or when less than half of the flow passes the forward-backward check
 lost_min_consistent: 0.5   # once tracking: a keyframe candidate with less than half passing is lost (not added)
+lost_max_residual_px: 0.0   # > 0: also lost where motion-only BA leaves the flow unexplained beyond this (px), and re-localise
 init_estimator: lmeds   # essential matrix by RANSAC (0.5 px inliers) or lmeds (no threshold)
 init_top_fraction: 0.3  # essential matrix from the 30 % most confident flow vectors
 init_subsets: 4         # ... checked on 4 disjoint random subsets of them:
