@@ -19,6 +19,7 @@ prior on the distance between the first fixed pose and a free pose (the farthest
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 
@@ -119,7 +120,8 @@ def median_residual(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Te
     (arguments as :func:`project_edges`), BA pixels: how well the poses and depths explain the flow
     (0 when nothing is observed)."""
     proj = project_edges(poses, inv_depth, rays, edges, intr)
-    norm = (edges.targets.to(proj.uv.dtype).transpose(1, 2) - proj.uv).norm(dim=1).flatten()
+    residual, _, _ = _residuals(edges, proj, huber=math.inf)
+    norm = residual.norm(dim=1).flatten()
     weight = (edges.weights.to(norm.dtype) * proj.valid).flatten()
     if not bool((weight > 0).any()):
         return 0.0

@@ -153,9 +153,9 @@ class DenseBAConfig(ComponentConfig):
     against one older keyframe of the window too (in turn from the newest down, one per candidate)
     and placed against it if that flow passes both checks: the camera may be back at a part of the
     map that the newest keyframe does not see.  Tracking is lost until a later frame passes (the
-    camera is back where the map is); lost frames add nothing and are logged.  Measured on the ten benchmark
-    scenes and the TUM clip, a keyframe's flow from its newest neighbour passed on 0.74 of the
-    pixels at least (attic; medians 0.91-0.97), so the check never fired there; 0 turns it off."""
+    camera is back where the map is); lost frames add nothing and are logged.  Measured on the ten
+    benchmark scenes and the TUM clip, a keyframe's flow from its newest neighbour passed on 0.74 of
+    the pixels at least (attic; medians 0.91-0.97), so the check never fired there; 0 turns it off."""
     lost_max_residual_px: float = 0.0
     """When set, nor is one that, placed by motion-only BA against the window's depths, leaves its
     flow unexplained: a confidence-weighted median residual above this (BA pixels); and a lost
@@ -574,9 +574,9 @@ class DenseBATracker:
     def _anchor(self, keyframe: _BAKeyframe) -> tuple[int, FlowPair] | None:
         """The window keyframe a candidate is placed against, and their flow pair: the newest, when
         that flow passes its forward-backward check on ``lost_min_consistent`` of the pixels; when it
-        does not, one older window keyframe per candidate, in turn from the newest down, re-localises
-        (the camera may be back at a part of the map that the newest keyframe does not see); None
-        while neither passes."""
+        does not and ``lost_max_residual_px`` is set, one older window keyframe per candidate, in turn
+        from the newest down, re-localises (the camera may be back at a part of the map that the
+        newest keyframe does not see); None while neither passes."""
         newest = len(self.keyframes) - 1
         pair = self.flow.pair(self.keyframes[newest].flow_image, keyframe.flow_image)
         consistent = pair.consistent_share()
