@@ -30,6 +30,7 @@ import torch
 from nerfslam.config.sweep import load_experiment
 from nerfslam.engine.assembly import build_tracking
 from nerfslam.engine.frame_stream import FrameStream
+from nerfslam.engine.run import set_threads
 from nerfslam.engine.tracking_feed import tracking_events
 from nerfslam.eval.protocols import Evaluator
 from nerfslam.eval.tracker_depth import keyframe_depths, tracker_depth_metrics, uncertainty_deciles
@@ -46,8 +47,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="give the dense BA tracker the ground-truth poses: the depth error of its matcher and BA alone")
     args = parser.parse_args(argv)
     cfg = load_experiment(Path(args.config), args.overrides).runs[0].config
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     sequence, tracker = build_tracking(cfg, torch.device("cpu"))
     if args.ground_truth_poses:
         if not isinstance(tracker, DenseBATracker):

@@ -255,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     from nerfslam.config import load_experiment
     from nerfslam.engine.experiment import run_experiment
     from nerfslam.engine.launchers import available_cores
+    from nerfslam.engine.shared_tracking import grouped
 
     args = parse_args(argv)
     if args.jobs is None:
@@ -281,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  skipped: its dataset folder {absent} does not exist (run from the repository root, "
                   "with ../shared/data beside it)")
             continue
-        run_ids = first_grid_point(experiment) if args.quick else [r.run_id for r in experiment.runs]
+        # Runs that share their tracking one after the other: the first records it, the others replay it.
+        run_ids = first_grid_point(experiment) if args.quick else [r.run_id for r in grouped(experiment.runs)]
         print(f"  {config.relative_to(REPO)} {' '.join(overrides)}")
         # One run at a time when runs go one after the other, so that each one's end is reported.
         batches = [[run_id] for run_id in run_ids] if args.jobs <= 1 else [run_ids]

@@ -1,4 +1,9 @@
-"""Run a sweep: pick the runs, skip the finished ones, launch the rest, write the report."""
+"""Run a sweep: pick the runs, skip the finished ones, launch the rest, write the report.
+
+Runs that can share their tracking (:mod:`nerfslam.engine.shared_tracking`) run one after the other
+and share it through ``out/tracking/``, which holds recordings only while an unfinished run of the
+experiment still needs them.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +15,7 @@ from nerfslam.config.sweep import Experiment, RunSpec
 from nerfslam.engine import run_folder
 from nerfslam.engine.launchers import Outcome, launch_local, launch_submitit
 from nerfslam.engine.out_folder import hold_experiment_folder
+from nerfslam.engine import shared_tracking
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +36,13 @@ def is_finished(spec: RunSpec, run_dir: Path) -> bool:
     return run_folder.finished_hash(run_dir) == spec.config_hash
 
 
+def _unfinished(experiment: Experiment, out: Path, but: list[tuple[RunSpec, Path]] = ()) -> list[RunSpec]:
+    """The experiment's runs (all of them, not only those selected) not finished under ``out``, other
+    than those in ``but``."""
+    skip = {spec.run_id for spec, _ in but}
+    return [s for s in experiment.runs if s.run_id not in skip and not is_finished(s, out / "runs" / s.run_id)]
+
+
 def run_experiment(experiment: Experiment, out: Path, patterns: list[str] = (), jobs: int = 1, force: bool = False,
                    launcher: str = "local", cluster: str | None = None, echo=print) -> list[Outcome]:
     """Run the selected runs of ``experiment`` under ``out/runs/`` and rebuild ``out``'s report.
@@ -48,7 +61,7 @@ def _run_locked(experiment: Experiment, runs: list[RunSpec], out: Path, jobs: in
     from nerfslam.report import write_report
 
     todo, outcomes = [], []
-    for spec in runs:
+    for spec in shared_tracking.grouped(runs):
         run_dir = out / "runs" / spec.run_id
         run_folder.recover(run_dir)  # safe under the lock: no other sweep is mid-swap here
         if not force and is_finished(spec, run_dir):
@@ -56,14 +69,18 @@ def _run_locked(experiment: Experiment, runs: list[RunSpec], out: Path, jobs: in
             outcomes.append(Outcome(spec.run_id, True, "skipped"))
         else:
             todo.append((spec, run_dir))
+    recordings = out / "tracking"
     if todo:
         echo(f"running {len(todo)} of {len(runs)} runs of {experiment.name} into {out}")
         if launcher == "local":
-            outcomes += launch_local(todo, jobs)
+            share = shared_tracking.sharing([spec for spec, _ in todo] + _unfinished(experiment, out, but=todo))
+            outcomes += launch_local(todo, jobs, {spec.run_id: recordings for spec, _ in todo
+                                                  if shared_tracking.group_of(spec.config) in share})
         elif launcher == "submitit":
             outcomes += launch_submitit(todo, out / "submitit", cluster)
         else:
             raise ValueError(f"--launcher {launcher!r}: unknown; use local or submitit")
+    shared_tracking.prune(recordings, shared_tracking.sharing(_unfinished(experiment, out)))
     for path in write_report(out):
         echo(f"wrote {path}")
     failed = [o for o in outcomes if not o.ok]

@@ -74,7 +74,7 @@ def run_processes() -> multiprocessing.context.BaseContext:
 
 
 def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int, cwd: str,
-           environ: dict[str, str]) -> None:
+           environ: dict[str, str], shared_tracking: Path | None) -> None:
     die_with_parent()
     # A fork server's child starts in the folder and environment the server started with (those of
     # this process's first launch): take the launching process's current ones, as a spawned process
@@ -84,7 +84,7 @@ def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int, c
     os.environ.update(environ)
     set_threads(threads)
     try:
-        run(spec, run_dir, index, count)
+        run(spec, run_dir, index, count, shared_tracking=shared_tracking)
         code = 0
     except KeyboardInterrupt:
         code = INTERRUPTED
@@ -116,8 +116,10 @@ def _outcome(spec: RunSpec, run_dir: Path, exitcode: int | None) -> Outcome:
     return Outcome(spec.run_id, False, f"run process died with exit code {exitcode} before it started")
 
 
-def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcome]:
-    """Run each ``(spec, run_dir)``; ``jobs`` processes at a time (0: in this process).
+def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1, shared_tracking: dict[str, Path] | None = None
+                 ) -> list[Outcome]:
+    """Run each ``(spec, run_dir)``; ``jobs`` processes at a time (0: in this process).  The runs named
+    in ``shared_tracking`` (run id -> folder) share their tracking there (:mod:`nerfslam.engine.shared_tracking`).
 
     Ctrl-C (KeyboardInterrupt) stops the run processes and propagates; their unfinished attempts
     are redone by the next sweep.
@@ -125,11 +127,12 @@ def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcom
     if jobs < 0:
         raise ValueError(f"jobs must be >= 0 (0: in this process), got {jobs}")
     count = len(runs)
+    shared_tracking = shared_tracking or {}
     if jobs == 0:
         outcomes = []
         for index, (spec, run_dir) in enumerate(runs):
             try:
-                run(spec, run_dir, index, count)
+                run(spec, run_dir, index, count, shared_tracking=shared_tracking.get(spec.run_id))
                 outcomes.append(Outcome(spec.run_id, True))
             except Exception:
                 outcomes.append(_outcome(spec, run_dir, 1))
@@ -143,7 +146,8 @@ def launch_local(runs: list[tuple[RunSpec, Path]], jobs: int = 1) -> list[Outcom
             while pending and len(active) < jobs:
                 index, (spec, run_dir) = pending.pop(0)
                 process = context.Process(target=_child, args=(spec, run_dir, index, count, share_of_cores(jobs),
-                                                                   os.getcwd(), dict(os.environ)),
+                                                                   os.getcwd(), dict(os.environ),
+                                                                   shared_tracking.get(spec.run_id)),
                                           name=spec.run_id)
                 process.start()
                 active.append((process, spec, run_dir))

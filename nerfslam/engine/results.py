@@ -24,6 +24,7 @@ from nerfslam.atomic import atomic_write
 from nerfslam.config.sweep import RunSpec
 from nerfslam.engine.assembly import Components
 from nerfslam.engine.callbacks import Callback, RunState
+from nerfslam.engine.shared_tracking import ReplayedTracker
 from nerfslam.engine.trainer import timing
 from nerfslam.eval.tracker_depth import keyframe_depths, tracker_depth_metrics
 from nerfslam.interfaces import KeyframePacket
@@ -72,6 +73,8 @@ class RunResults(Callback):
             "peak_rss_mb": peak_rss_mb(), "device": str(parts.device), "versions": versions(),
             "hardware": hardware.describe(parts.device, getattr(parts.mapper, "mlp_precision", None)),
         }
+        if isinstance(parts.tracker, ReplayedTracker):
+            results["tracking_replayed_from"] = parts.tracker.source
         if state.final_evaluation_error is not None:
             results["error"] = metrics["evaluation_error"]
         atomic_write(run_dir / "results.json", json.dumps(jsonable(results), indent=2))

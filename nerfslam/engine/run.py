@@ -30,6 +30,7 @@ from nerfslam.engine.assembly import assemble, resolve_device
 from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine.loggers import CSVLogger, ProgressLine, TensorBoardLogger, TextLog
 from nerfslam.engine.results import RunResults
+from nerfslam.engine.shared_tracking import RecordingTracker, ReplayedTracker, shared_tracker
 from nerfslam.engine.snapshots import Snapshots
 from nerfslam.engine.trainer import Trainer
 
@@ -72,8 +73,11 @@ def _attach_log(run_dir: Path) -> logging.Handler:
 
 
 def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
-        extra_callbacks: list[Callback] = ()) -> Path:
+        extra_callbacks: list[Callback] = (), shared_tracking: Path | None = None) -> Path:
     """Execute one run and swap it in as ``run_dir`` when it finishes; returns ``run_dir``.
+
+    With ``shared_tracking`` (a folder its sweep gives to runs that can share their tracking, see
+    :mod:`nerfslam.engine.shared_tracking`) the run replays a matching recording there, or records one.
 
     Raises whatever the run raised, after writing ``error.txt`` into the failed attempt's folder (see
     :func:`nerfslam.engine.run_folder.keep_failure`).  An interrupted run (Ctrl-C) leaves its staging
@@ -99,6 +103,11 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             progress.status(f"loading {cfg.dataset.name} data (a synthetic scene is generated on first use)")
 
         parts = assemble(cfg, device)
+        parts.tracker = shared_tracker(cfg, parts.sequence, parts.tracker, shared_tracking, spec.run_id)
+        if isinstance(parts.tracker, ReplayedTracker):
+            log.info("tracking replayed from run %s (%s)", parts.tracker.source["run_id"], parts.tracker.folder)
+        elif isinstance(parts.tracker, RecordingTracker):
+            log.info("recording the tracker's output into %s for the runs that share it", parts.tracker.final)
         callbacks: list[Callback] = [TextLog(), CSVLogger()]
         if concurrent:
             callbacks.append(ThreadsBackAfterTracking(cfg.threads or threads_before[0]))
