@@ -16,8 +16,8 @@ the same order, to the bit.
 - **Timing**: a replayed run reports its own time (the replay takes a fraction of a second); its
   ``results.json`` names the run that tracked and that run's time inside the tracker
   (``tracking_replayed_from``).
-- **Disk**: a recording of the dense BA tracker on 200 frames at 320x240 holds ~0.6 GB (every packet
-  re-sends the window).  The sweep runs a group's members one after the other (:func:`grouped`) and
+- **Disk**: a recording of the dense BA tracker on 200 frames at 320x240 holds ~0.3 GB (every packet
+  re-sends the window's depths).  The sweep runs a group's members one after the other (:func:`grouped`) and
   deletes a recording once its group has no unfinished run (:func:`prune`).
 """
 
@@ -112,23 +112,28 @@ def fingerprint(cfg: RunConfig, sequence: Sequence) -> str:
     return hashlib.sha256(json.dumps(items, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _save_packet(packet: KeyframePacket, path: Path) -> None:
-    fields = {name: getattr(packet, name) for name in ("frame_ids", "poses", "pose_covariances", "images", "depths",
-                                                       "depth_variances")}
+def _save_packet(packet: KeyframePacket, path: Path, image_names: list[str] | None) -> None:
+    """``packet`` to ``path``; its images by the names of their files (see ``RecordingTracker``), or
+    inline where ``image_names`` is None."""
+    fields = {name: getattr(packet, name) for name in ("frame_ids", "poses", "pose_covariances", "depths", "depth_variances")}
     k = packet.intrinsics
-    torch.save({**fields, "frame_index": packet.frame_index,
-                "intrinsics": [k.fx, k.fy, k.cx, k.cy, k.width, k.height]}, path)
+    torch.save({**fields, "images": packet.images if image_names is None else image_names,
+                "frame_index": packet.frame_index, "intrinsics": [k.fx, k.fy, k.cx, k.cy, k.width, k.height]}, path)
 
 
 def _load_packet(path: Path) -> KeyframePacket:
     data = torch.load(path, weights_only=True)
     fx, fy, cx, cy, width, height = data.pop("intrinsics")
+    if isinstance(data["images"], list):
+        data["images"] = torch.stack([torch.load(path.with_name(name), weights_only=True) for name in data["images"]])
     return KeyframePacket(**data, intrinsics=Intrinsics(fx, fy, cx, cy, int(width), int(height)))
 
 
 class RecordingTracker:
     """``tracker``, recording each call's packet into ``folder/<group>``, which appears complete or not
-    at all: the recording is written beside it and renamed in after ``finish()``."""
+    at all: the recording is written beside it and renamed in after ``finish()``.  Each keyframe's
+    image is written once (the packets re-send the window's images; their depths change), unless
+    the tracker re-sends a keyframe with another image."""
 
     def __init__(self, tracker: Tracker, folder: Path, group: str, key: str, run_id: str):
         self.tracker, self.key, self.run_id = tracker, key, run_id
@@ -139,6 +144,22 @@ class RecordingTracker:
         self.staging.mkdir(parents=True)
         self.calls: list[list] = []  # [frame index (None: finish), packet file or None]
         self.seconds = 0.0
+        self.image_digests: dict[int, bytes] = {}  # frame id -> digest of the image written for it
+
+    def _image_names(self, packet: KeyframePacket) -> list[str] | None:
+        """The files of the packet's images, writing those not written yet; None when a keyframe
+        comes with another image than before (the packet then keeps its images)."""
+        names = []
+        for frame_id, image in zip(packet.frame_ids.tolist(), packet.images):
+            digest = hashlib.blake2b(image.numpy().tobytes()).digest()
+            name = f"image_{frame_id:06d}.pt"
+            if frame_id not in self.image_digests:
+                self.image_digests[frame_id] = digest
+                torch.save(image.clone(), self.staging / name)
+            elif self.image_digests[frame_id] != digest:
+                return None
+            names.append(name)
+        return names
 
     def _record(self, frame_index: int | None, call) -> KeyframePacket | None:
         start = time.perf_counter()
@@ -147,7 +168,7 @@ class RecordingTracker:
         name = None
         if packet is not None:
             name = f"packet_{len(self.calls):05d}.pt"
-            _save_packet(packet, self.staging / name)
+            _save_packet(packet, self.staging / name, self._image_names(packet))
         self.calls.append([frame_index, name])
         return packet
 

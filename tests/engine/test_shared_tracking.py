@@ -11,6 +11,7 @@ from nerfslam.engine import shared_tracking
 from nerfslam.engine.experiment import run_experiment
 from nerfslam.engine.run import run
 from nerfslam.engine.shared_tracking import RecordingTracker, ReplayedTracker, group_of, grouped
+from nerfslam.interfaces import Frame, KeyframePacket
 
 PACKET_FIELDS = ("frame_ids", "poses", "pose_covariances", "images", "depths", "depth_variances")
 
@@ -99,3 +100,44 @@ def test_a_recording_made_by_other_code_is_tracked_again_and_replaced(experiment
     recording = json.loads((folder / group_of(fast.config) / shared_tracking.RECORDING).read_text())
     assert recording["run_id"] == fast.run_id
     assert "tracking_replayed_from" not in json.loads((tmp_path / "fast" / "results.json").read_text())
+
+
+class _Sends:
+    """A tracker that returns the given packets, one per frame."""
+
+    map_frame_is_world, uses_ground_truth = False, False
+
+    def __init__(self, packets):
+        self.packets = iter(packets)
+
+    def track(self, frame):
+        return next(self.packets)
+
+    def finish(self):
+        return None
+
+    def trajectory(self):
+        return torch.zeros(0, dtype=torch.int64), torch.zeros(0, 4, 4)
+
+
+def test_a_keyframe_re_sent_with_another_image_replays_with_that_image(tmp_path):
+    intrinsics = toy_components.ToySequence(toy_components.ToyDatasetConfig()).intrinsics
+    first, second, other = (torch.rand(1, intrinsics.height, intrinsics.width, 3) for _ in range(3))
+
+    def packet(ids, images):
+        k = len(ids)
+        return KeyframePacket(frame_ids=torch.tensor(ids), poses=torch.eye(4).repeat(k, 1, 1),
+                              pose_covariances=torch.eye(6).repeat(k, 1, 1), images=images, depths=None,
+                              depth_variances=None, intrinsics=intrinsics, frame_index=ids[-1])
+
+    sent = [packet([0], first), packet([0, 1], torch.cat([first, second])), packet([0, 1], torch.cat([other, second]))]
+    frames = [Frame(i, 0.0, first[0].numpy(), None, None, intrinsics) for i in range(3)]
+    recorder = RecordingTracker(_Sends(sent), tmp_path, "g", "key", "first")
+    for frame in frames:
+        recorder.track(frame)
+    recorder.finish()
+    replay = ReplayedTracker(tmp_path / "g", like=recorder)
+    for frame, theirs in zip(frames, sent):
+        ours = replay.track(frame)
+        assert torch.equal(ours.images, theirs.images) and ours.depths is None
+    assert len(list((tmp_path / "g").glob("image_*.pt"))) == 2  # written once each; the re-sent other image inline
