@@ -16,7 +16,8 @@ Sim(3) scale (monocular trackers work in their own units):
 
 :func:`uncertainty_deciles` goes further for ``experiments/depth_calibration.py``: error against
 predicted sigma per tenth of the pixels, and the mean error under the weights ``1 / variance`` the
-weighted depth loss gives them (above the plain mean error, the weights favour the worse pixels).
+weighted depth loss gives them (above the plain mean error, the weights favour the worse pixels);
+so does :func:`keyframe_scale_drift`, each keyframe's own scale against the map's.
 """
 
 from __future__ import annotations
@@ -38,6 +39,18 @@ def keyframe_depths(packet: KeyframePacket) -> dict[int, tuple[np.ndarray, np.nd
             for k, index in enumerate(packet.frame_ids.tolist())}
 
 
+def _keyframe_pixels(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float):
+    """Per keyframe that has ground truth of its size: its depth, the ground truth and the predicted
+    sigma ``(P,)`` each, in metres, over the pixels valid in both, and the count of pixels with
+    ground truth (arguments as :func:`tracker_depth_metrics`)."""
+    for index, (depth, variance) in sorted(depths.items()):
+        gt = ground_truth.depth(index)
+        if gt is None or gt.shape != depth.shape:
+            continue
+        valid = valid_depth(depth) & valid_depth(gt)  # a packet's valid depth has a finite, positive variance
+        yield depth[valid] * scale, gt[valid], np.sqrt(variance[valid]) * scale, int(valid_depth(gt).sum())
+
+
 def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float
                        ) -> tuple[np.ndarray, np.ndarray, int]:
     """Absolute depth error and predicted sigma ``(P,)`` each, in metres, over the pixels valid in
@@ -45,15 +58,42 @@ def _errors_and_sigmas(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_
     (arguments as :func:`tracker_depth_metrics`)."""
     errors, sigmas = [np.zeros(0)], [np.zeros(0)]
     with_truth = 0
-    for index, (depth, variance) in sorted(depths.items()):
-        gt = ground_truth.depth(index)
-        if gt is None or gt.shape != depth.shape:
-            continue
-        valid = valid_depth(depth) & valid_depth(gt)  # a packet's valid depth has a finite, positive variance
-        with_truth += int(valid_depth(gt).sum())
-        errors.append(np.abs(depth[valid] * scale - gt[valid]))
-        sigmas.append(np.sqrt(variance[valid]) * scale)
+    for depth, gt, sigma, count in _keyframe_pixels(depths, ground_truth, scale):
+        errors.append(np.abs(depth - gt))
+        sigmas.append(sigma)
+        with_truth += count
     return np.concatenate(errors), np.concatenate(sigmas), with_truth
+
+
+def keyframe_scale_drift(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float) -> dict:
+    """How far each keyframe's depth scale strays from the one scale of the trajectory's alignment: a
+    diagnostic that uses the ground truth per keyframe (``experiments/depth_calibration.py``), not a
+    metric of the tracker.
+
+    A keyframe's ratio is the median of ground truth over its depth on its better-measured half
+    (sigma at most the keyframe's median; the rest is mostly the BA's prior).  A monocular map's scale
+    drifts along the trajectory; where the predicted sigmas leave that out, the best-measured pixels
+    are off by the drift times their depth, far beyond their sigma.  ``within_1sigma_rescaled`` is
+    ``within_1sigma`` again with each keyframe's depth times its own ratio: the gap to the plain one
+    is what the drift costs the calibration.
+
+    Returns:
+        ``{"keyframes", "ratio_std", "ratio_min", "ratio_max", "within_1sigma_rescaled"}`` (arguments
+        as :func:`tracker_depth_metrics`), or ``{}`` when no keyframe can be compared.
+    """
+    ratios, within, pixels = [], 0, 0
+    for depth, gt, sigma, _ in _keyframe_pixels(depths, ground_truth, scale):
+        if not depth.size:
+            continue
+        better = sigma <= np.median(sigma)
+        ratio = float(np.median(gt[better] / depth[better]))
+        ratios.append(ratio)
+        within += int(np.sum(np.abs(depth * ratio - gt) <= sigma * ratio))
+        pixels += depth.size
+    if not ratios:
+        return {}
+    return {"keyframes": len(ratios), "ratio_std": float(np.std(ratios)), "ratio_min": min(ratios),
+            "ratio_max": max(ratios), "within_1sigma_rescaled": within / pixels}
 
 
 def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weights: np.ndarray | None = None

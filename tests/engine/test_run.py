@@ -250,3 +250,27 @@ def test_uncertainty_deciles_match_calibrated_noise_and_expose_overconfident_pix
     # The loss's variance floor caps what a pixel can weigh.
     floored = uncertainty_deciles({0: (depth, sigma**2)}, truth, scale=1.0, variance_floor=0.05**2)
     assert floored["deciles"]["weight_share"][0] < fooled["deciles"]["weight_share"][0]
+
+
+def test_keyframe_scale_drift_recovers_each_keyframes_scale_and_what_it_costs_the_sigmas():
+    import numpy as np
+
+    from nerfslam.eval.tracker_depth import keyframe_scale_drift, tracker_depth_metrics
+
+    rng = np.random.default_rng(2)
+    gt = np.full((60, 80), 2.0)
+    truth = type("GT", (), {"depth": lambda self, i: gt})()
+    drifts = np.array([0.95, 1.0, 1.02, 1.05])  # keyframe k's map is 1 / drift too deep
+    depths = {}
+    for k, drift in enumerate(drifts):
+        sigma = np.exp(rng.uniform(np.log(0.005), np.log(0.05), gt.shape))
+        depths[k] = ((gt + sigma * rng.standard_normal(gt.shape)) / drift / 2, (sigma / drift / 2) ** 2)
+    report = keyframe_scale_drift(depths, truth, scale=2.0)
+    assert report["keyframes"] == 4
+    assert report["ratio_min"] == pytest.approx(0.95, abs=2e-3) and report["ratio_max"] == pytest.approx(1.05, abs=2e-3)
+    assert report["ratio_std"] == pytest.approx(np.std(drifts), abs=2e-3)
+    # Sigmas honest but for the drift: rescaled, 68 % within one sigma; as sent, far fewer.
+    assert report["within_1sigma_rescaled"] == pytest.approx(0.68, abs=0.03)
+    plain = tracker_depth_metrics(depths, truth, scale=2.0)["depth_uncertainty"]["within_1sigma"]
+    assert plain < 0.45
+    assert keyframe_scale_drift({}, truth, scale=1.0) == {}
