@@ -112,6 +112,12 @@ def fingerprint(cfg: RunConfig, sequence: Sequence) -> str:
     return hashlib.sha256(json.dumps(items, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _recorded_key(recording: Path) -> str | None:
+    """The key of the complete recording in folder ``recording``, None if there is none."""
+    path = recording / RECORDING
+    return json.loads(path.read_text()).get("key") if path.is_file() else None
+
+
 def _save_packet(packet: KeyframePacket, path: Path, image_names: list[str] | None) -> None:
     """``packet`` to ``path``; its images by the names of their files (see ``RecordingTracker``), or
     inline where ``image_names`` is None."""
@@ -181,12 +187,15 @@ class RecordingTracker:
         torch.save({"frame_ids": ids, "poses": poses}, self.staging / "trajectory.pt")
         atomic_write(self.staging / RECORDING, json.dumps(
             {"key": self.key, "run_id": self.run_id, "tracking_s": self.seconds, "calls": self.calls}))
+        if _recorded_key(self.final) == self.key:  # a sibling tracking at the same time was first; a
+            shutil.rmtree(self.staging)              # run may be replaying it already: keep it
+            return packet
         old = self.final.with_name(self.staging.name + ".old")
-        if self.final.exists():
+        if self.final.exists():  # a recording for other code or data
             self.final.rename(old)
         try:
             self.staging.rename(self.final)
-        except OSError:  # a sibling running at the same time renamed its own (the same) recording in first
+        except OSError:  # a sibling renamed its own (the same) recording in since
             shutil.rmtree(self.staging, ignore_errors=True)
         shutil.rmtree(old, ignore_errors=True)
         return packet
@@ -242,7 +251,6 @@ def shared_tracker(cfg: RunConfig, sequence: Sequence, tracker: Tracker, folder:
     if folder is None or group is None:
         return tracker
     key = fingerprint(cfg, sequence)
-    recorded = folder / group / RECORDING
-    if recorded.is_file() and json.loads(recorded.read_text()).get("key") == key:
+    if _recorded_key(folder / group) == key:
         return ReplayedTracker(folder / group, like=tracker)
     return RecordingTracker(tracker, folder, group, key, run_id)

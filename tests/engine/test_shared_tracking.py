@@ -141,3 +141,28 @@ def test_a_keyframe_re_sent_with_another_image_replays_with_that_image(tmp_path)
         ours = replay.track(frame)
         assert torch.equal(ours.images, theirs.images) and ours.depths is None
     assert len(list((tmp_path / "g").glob("image_*.pt"))) == 2  # written once each; the re-sent other image inline
+
+
+def test_a_sibling_that_recorded_the_same_meanwhile_leaves_the_first_recording_in_place(experiment, tmp_path):
+    spec = load_experiment(experiment).runs[0]
+    sequence = toy_components.ToySequence(spec.config.dataset)
+    frames = [sequence.observation(i) for i in range(len(sequence))]
+    folder = tmp_path / "tracking"
+
+    def recorder(run_id):
+        tracker = toy_components.ToyTracker(spec.config.tracker, ground_truth=sequence.ground_truth,
+                                            intrinsics=sequence.intrinsics)
+        return RecordingTracker(tracker, folder, "g", "key", run_id)
+
+    first, second = recorder("first"), recorder("second")
+    second.staging = folder / ".g.other-process"  # as another process's would be
+    second.staging.mkdir()
+    for frame in frames:
+        first.track(frame), second.track(frame)
+    first.finish()
+    replay = ReplayedTracker(folder / "g", like=first)  # a third run starts replaying it
+    replay.track(frames[0])
+    second.finish()
+    assert json.loads((folder / "g" / shared_tracking.RECORDING).read_text())["run_id"] == "first"
+    assert sum(replay.track(frame) is not None for frame in frames[1:]) == 3 and replay.finish() is None
+    assert [p.name for p in folder.iterdir()] == ["g"]
