@@ -166,3 +166,10 @@ def test_a_sibling_that_recorded_the_same_meanwhile_leaves_the_first_recording_i
     assert json.loads((folder / "g" / shared_tracking.RECORDING).read_text())["run_id"] == "first"
     assert sum(replay.track(frame) is not None for frame in frames[1:]) == 3 and replay.finish() is None
     assert [p.name for p in folder.iterdir()] == ["g"]
+
+
+def test_parallel_runs_of_a_group_finish_and_leave_no_recording(experiment, tmp_path):
+    out = tmp_path / "out"
+    outcomes = run_experiment(load_experiment(experiment), out, jobs=2, echo=lambda *_: None)
+    assert all(o.ok for o in outcomes) and len(outcomes) == 3
+    assert len(list(out.glob("runs/*/results.json"))) == 3 and not (out / "tracking").exists()
