@@ -98,14 +98,19 @@ def _code_digest() -> str:
     return digest.hexdigest()[:16]
 
 
-def fingerprint(cfg: RunConfig, sequence: Sequence) -> str:
+def fingerprint(cfg: RunConfig, sequence: Sequence, ignore: Path | None = None) -> str:
     """What a recording must match beyond the group: the package source, library versions, the
     threads this process runs with, the frame count and intrinsics, and every file under the
-    sequence's ``source`` (name, size, modification time; a dataset without one is known by its
-    config alone)."""
+    sequence's ``source`` folder, or under the folder of its ``source`` file (a transforms.json's
+    images lie beside it): name, size, modification time.  A dataset without a ``source`` is known
+    by its config alone.  Files under ``ignore`` are left out (the experiment's own output, should it
+    lie in the dataset's folder)."""
     source = getattr(sequence, "source", None)
-    files = [] if source is None else sorted(Path(source).rglob("*")) if Path(source).is_dir() else [Path(source)]
-    stats = [(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files if p.is_file()]
+    root = None if source is None else Path(source) if Path(source).is_dir() else Path(source).parent
+    files = [] if root is None else sorted(root.rglob("*"))
+    ignore = None if ignore is None else ignore.resolve()
+    stats = [(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files
+             if p.is_file() and not (ignore is not None and p.resolve().is_relative_to(ignore))]
     items = {"group": group_of(cfg), "code": _code_digest(), "torch": torch.__version__, "numpy": np.__version__,
              "opencv": cv2.__version__, "scipy": scipy.__version__, "threads": [torch.get_num_threads(), cv2.getNumThreads()],
              "frames": len(sequence), "intrinsics": str(sequence.intrinsics), "files": stats}
@@ -246,11 +251,12 @@ class ReplayedTracker:
 def shared_tracker(cfg: RunConfig, sequence: Sequence, tracker: Tracker, folder: Path | None, run_id: str
                    ) -> Tracker:
     """The tracker a run uses: ``tracker`` itself without a ``folder`` (or when the run cannot share),
-    else the replay of a matching recording in ``folder``, else ``tracker`` recording into it."""
+    else the replay of a matching recording in ``folder``, else ``tracker`` recording into it.
+    ``folder`` is the experiment's ``tracking/``: its parent is the experiment's output."""
     group = group_of(cfg)
     if folder is None or group is None:
         return tracker
-    key = fingerprint(cfg, sequence)
+    key = fingerprint(cfg, sequence, ignore=folder.parent)
     if _recorded_key(folder / group) == key:
         return ReplayedTracker(folder / group, like=tracker)
     return RecordingTracker(tracker, folder, group, key, run_id)

@@ -173,3 +173,19 @@ def test_parallel_runs_of_a_group_finish_and_leave_no_recording(experiment, tmp_
     outcomes = run_experiment(load_experiment(experiment), out, jobs=2, echo=lambda *_: None)
     assert all(o.ok for o in outcomes) and len(outcomes) == 3
     assert len(list(out.glob("runs/*/results.json"))) == 3 and not (out / "tracking").exists()
+
+
+def test_the_fingerprint_follows_the_datasets_files_but_not_the_experiments_output_among_them(experiment, tmp_path):
+    cfg = load_experiment(experiment).runs[0].config
+    data = tmp_path / "data"
+    (data / "rgb").mkdir(parents=True)
+    (data / "rgb" / "0.png").write_bytes(b"frame")
+    sequence = toy_components.ToySequence(cfg.dataset)
+    sequence.source = data / "transforms.json"  # a file source: the files beside it count
+    (data / "transforms.json").write_text("{}")
+    key = shared_tracking.fingerprint(cfg, sequence, ignore=data / "out")
+    (data / "out" / "tracking").mkdir(parents=True)
+    (data / "out" / "tracking" / "packet.pt").write_bytes(b"a recording")
+    assert shared_tracking.fingerprint(cfg, sequence, ignore=data / "out") == key
+    (data / "rgb" / "0.png").write_bytes(b"another frame")
+    assert shared_tracking.fingerprint(cfg, sequence, ignore=data / "out") != key
