@@ -12,10 +12,9 @@ import logging
 from pathlib import Path
 
 from nerfslam.config.sweep import Experiment, RunSpec
-from nerfslam.engine import run_folder
+from nerfslam.engine import run_folder, shared_tracking
 from nerfslam.engine.launchers import Outcome, launch_local, launch_submitit
 from nerfslam.engine.out_folder import hold_experiment_folder
-from nerfslam.engine import shared_tracking
 
 log = logging.getLogger(__name__)
 

@@ -30,7 +30,7 @@ from nerfslam.engine.assembly import assemble, resolve_device
 from nerfslam.engine.callbacks import Callback, RunState
 from nerfslam.engine.loggers import CSVLogger, ProgressLine, TensorBoardLogger, TextLog
 from nerfslam.engine.results import RunResults
-from nerfslam.engine.shared_tracking import RecordingTracker, ReplayedTracker, shared_tracker
+from nerfslam.engine.shared_tracking import shared_tracker
 from nerfslam.engine.snapshots import Snapshots
 from nerfslam.engine.trainer import Trainer
 
@@ -104,10 +104,6 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
 
         parts = assemble(cfg, device)
         parts.tracker = shared_tracker(cfg, parts.sequence, parts.tracker, shared_tracking, spec.run_id)
-        if isinstance(parts.tracker, ReplayedTracker):
-            log.info("tracking replayed from run %s (%s)", parts.tracker.source["run_id"], parts.tracker.folder)
-        elif isinstance(parts.tracker, RecordingTracker):
-            log.info("recording the tracker's output into %s for the runs that share it", parts.tracker.final)
         callbacks: list[Callback] = [TextLog(), CSVLogger()]
         if concurrent:
             callbacks.append(ThreadsBackAfterTracking(cfg.threads or threads_before[0]))

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import shutil
 import time
@@ -43,6 +44,8 @@ from nerfslam.config.sweep import RunSpec, config_dict
 from nerfslam.data.sequence import Sequence
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame, KeyframePacket, Tracker
+
+log = logging.getLogger("nerfslam")
 
 RECORDING = "recording.json"
 """The file that makes a recording folder complete (written last, before the folder is renamed in)."""
@@ -258,5 +261,8 @@ def shared_tracker(cfg: RunConfig, sequence: Sequence, tracker: Tracker, folder:
         return tracker
     key = fingerprint(cfg, sequence, ignore=folder.parent)
     if _recorded_key(folder / group) == key:
-        return ReplayedTracker(folder / group, like=tracker)
+        replay = ReplayedTracker(folder / group, like=tracker)
+        log.info("tracking replayed from run %s (%s)", replay.source["run_id"], replay.folder)
+        return replay
+    log.info("recording the tracker's output into %s for the runs that share it", folder / group)
     return RecordingTracker(tracker, folder, group, key, run_id)
