@@ -23,9 +23,11 @@
  * forward and the point gradient 16 points at a time (forward_level_avx512 and
  * backward_points_level_avx512 below; forward 23 against 31 ms for 4096 rays x 48 samples on two
  * cores), with the same operations in the same order as the scalar loops, so their results are
- * bit-identical to them.  The table backward stays scalar: its scatter-add, not the corner
+ * bit-identical to them.  They read the points as coordinate planes, made once per call
+ * (coordinate_planes).  The table backward stays scalar: its scatter-add, not the corner
  * arithmetic, bounds it, and 16-wide corners did not make it faster. */
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #ifdef _OPENMP
 #include <omp.h>
@@ -61,6 +63,20 @@ static level_t make_level(const int64_t *resolution, const int64_t *offset, cons
     return lv;
 }
 
+/* The points (n, 3) as three coordinate planes x[n], y[n], z[n] (malloc'd; NULL when out of memory):
+ * the vector paths load 8 or 16 consecutive coordinates of a plane where points would need a gather
+ * per coordinate, and do so once per level.  A forward at 196608 points, float32 table, AVX2: 25 %
+ * faster to bfloat16 features, 19 % to float32 ones (interleaved in one process, 2-core EPYC). */
+static float *coordinate_planes(const float *points, int64_t n) {
+    float *planes = (float *)malloc((size_t)(3 * n) * sizeof(float));
+    if (planes != NULL)
+        for (int64_t i = 0; i < n; i++)
+            for (int a = 0; a < 3; a++) planes[a * n + i] = points[3 * i + a];
+    return planes;
+}
+
+#define NO_PLANES(points, n) ((float *)NULL)
+
 INLINE float bf16_to_f32(uint16_t h) {
     uint32_t bits = (uint32_t)h << 16;
     float f;
@@ -78,10 +94,11 @@ INLINE uint16_t f32_to_bf16(float f) {
 #define AS_IS(x) (x)
 
 /* Generates the kernels for table type T with out/grad_out type G, read by LOAD and written by STORE.
- * SIMD_FORWARD(path, points, table, out, n, l, num_levels, lv) and SIMD_BACKWARD_POINTS(path,
- * points, table, grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points
- * on the vector path simd_serves() chose and return how many (0: none, the scalar loop does all). */
-#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS)                \
+ * SIMD_FORWARD(path, planes, table, out, n, l, num_levels, lv) and SIMD_BACKWARD_POINTS(path,
+ * planes, table, grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points
+ * on the vector path simd_serves() chose and return how many (0: none, the scalar loop does all);
+ * PLANES(points, n) gives them the points as coordinate planes (NO_PLANES: no vector path). */
+#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS, PLANES)        \
     INLINE T clamp01_##SUFFIX(T v) { return v < (T)0 ? (T)0 : (v > (T)1 ? (T)1 : v); }                     \
                                                                                                            \
     /* Cell corner index along one axis and the fraction within the cell.  NaN maps to corner 0 and        \
@@ -153,16 +170,19 @@ INLINE uint16_t f32_to_bf16(float f) {
                                    const int64_t *offset, const uint8_t *dense, int64_t n,                 \
                                    int64_t num_levels, int64_t F, int num_threads, G *out) {               \
         int simd = simd_serves(F, offset[num_levels], num_levels);                                         \
+        float *planes = simd ? PLANES(points, n) : NULL;                                                   \
+        if (planes == NULL) simd = SIMD_SCALAR;                                                            \
         _Pragma("omp parallel for schedule(dynamic, 1) num_threads(num_threads)")                          \
         for (int64_t j = 0; j < num_levels; j++) {                                                         \
             int64_t l = num_levels - 1 - j;                                                                \
             level_t lv = make_level(resolution, offset, dense, l);                                         \
-            int64_t done = simd ? SIMD_FORWARD(simd, points, table, out, n, l, num_levels, &lv) : 0;       \
+            int64_t done = simd ? SIMD_FORWARD(simd, planes, table, out, n, l, num_levels, &lv) : 0;       \
             const T *rest = points + 3 * done;                                                             \
             G *rest_out = out + done * num_levels * F;                                                     \
             if (F == 2) forward_level_##SUFFIX(rest, table, rest_out, n - done, l, num_levels, &lv, 2);    \
             else forward_level_##SUFFIX(rest, table, rest_out, n - done, l, num_levels, &lv, F);           \
         }                                                                                                  \
+        free(planes);                                                                                      \
     }                                                                                                      \
                                                                                                            \
     INLINE void backward_level_##SUFFIX(const T *points, const G *grad_out, T *grad_table, int64_t n,      \
@@ -229,6 +249,8 @@ INLINE uint16_t f32_to_bf16(float f) {
                                            const uint8_t *dense, int64_t n, int64_t num_levels,            \
                                            int64_t F, int num_threads, T *grad_partial) {                  \
         int simd = simd_serves(F, offset[num_levels], num_levels);                                         \
+        float *planes = simd ? PLANES(points, n) : NULL;                                                   \
+        if (planes == NULL) simd = SIMD_SCALAR;                                                            \
         _Pragma("omp parallel num_threads(num_threads)")                                                   \
         {                                                                                                  \
             T *mine = grad_partial + (int64_t)omp_get_thread_num() * n * 3;                                \
@@ -236,7 +258,7 @@ INLINE uint16_t f32_to_bf16(float f) {
             for (int64_t j = 0; j < num_levels; j++) {                                                     \
                 int64_t l = num_levels - 1 - j;                                                            \
                 level_t lv = make_level(resolution, offset, dense, l);                                     \
-                int64_t done = simd ? SIMD_BACKWARD_POINTS(simd, points, table, grad_out, mine, n, l,      \
+                int64_t done = simd ? SIMD_BACKWARD_POINTS(simd, planes, table, grad_out, mine, n, l,      \
                                                            num_levels, &lv) : 0;                           \
                 const T *rest = points + 3 * done;                                                         \
                 const G *rest_grad = grad_out + done * num_levels * F;                                     \
@@ -248,6 +270,7 @@ INLINE uint16_t f32_to_bf16(float f) {
                                                    num_levels, &lv, F);                                    \
             }                                                                                              \
         }                                                                                                  \
+        free(planes);                                                                                      \
     }
 
 /* ---- AVX-512 and AVX2 forward and point gradient (x86-64, GCC or clang; chosen at run time) ---- */
@@ -266,14 +289,15 @@ static int simd_requested = SIMD_AVX512;
 #include <immintrin.h>
 #define SIMD_TARGET __attribute__((target("avx512f")))
 
-/* Rows (8 x 16 lanes, as in corners_f32) and fractions (3 x 16) of points p[0 .. 16). */
-SIMD_TARGET INLINE void corners16(const float *p, const level_t *lv, __m512i row[8], __m512 frac[3]) {
-    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
-    const __m512i xyz = _mm512_mullo_epi32(lane, _mm512_set1_epi32(3)), one = _mm512_set1_epi32(1);
+/* Rows (8 x 16 lanes, as in corners_f32) and fractions (3 x 16) of points i .. i + 16 of the
+ * coordinate planes (see coordinate_planes) of n points. */
+SIMD_TARGET INLINE void corners16(const float *planes, int64_t n, int64_t i, const level_t *lv, __m512i row[8],
+                                  __m512 frac[3]) {
+    const __m512i one = _mm512_set1_epi32(1);
     const __m512 zero_f = _mm512_setzero_ps(), one_f = _mm512_set1_ps(1.0f), res = _mm512_set1_ps((float)lv->res);
     __m512i c[3];
     for (int a = 0; a < 3; a++) {
-        __m512 v = _mm512_i32gather_ps(xyz, p + a, 4);
+        __m512 v = _mm512_loadu_ps(planes + a * n + i);
         /* max/min return their second operand for NaN: NaN stays NaN, as in clamp01_f32. */
         v = _mm512_min_ps(one_f, _mm512_max_ps(zero_f, v));
         __m512 s = _mm512_mul_ps(v, res);
@@ -327,12 +351,12 @@ SIMD_TARGET INLINE void gather16(const float *table, __m512i row, __m512 *f0, __
     *f1 = _mm512_permutex2var_ps(lo, _mm512_add_epi32(even, _mm512_set1_epi32(1)), hi);
 }
 
-/* Requests the corner rows of points p[0 .. 16) of this level. */
-SIMD_TARGET INLINE void prefetch16(const float *p, const level_t *lv, const float *table) {
+/* Requests the corner rows of points i .. i + 16 of this level. */
+SIMD_TARGET INLINE void prefetch16(const float *planes, int64_t n, int64_t i, const level_t *lv, const float *table) {
     __m512i row[8];
     __m512 unused[3];
     int32_t rows[16] __attribute__((aligned(64)));
-    corners16(p, lv, row, unused);
+    corners16(planes, n, i, lv, row, unused);
     for (int k = 0; k < 8; k++) {
         _mm512_store_si512(rows, row[k]);
         for (int q = 0; q < 16; q++) __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
@@ -341,15 +365,15 @@ SIMD_TARGET INLINE void prefetch16(const float *p, const level_t *lv, const floa
 
 /* forward_level_f32 (bf16_out 0, out float) or forward_level_f32_bf16 (1, out uint16_t bits) for
  * F == 2 and the points [0, n - n % 16); returns how many points it did. */
-SIMD_TARGET static int64_t forward_level_avx512(const float *points, const float *table, void *out, int64_t n, int64_t l,
+SIMD_TARGET static int64_t forward_level_avx512(const float *planes, const float *table, void *out, int64_t n, int64_t l,
                                                 int64_t num_levels, const level_t *lv, int bf16_out) {
     const __m512 one = _mm512_set1_ps(1.0f);
     int64_t blocks = n / 16;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) prefetch16(points + 3 * (16 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) prefetch16(planes, n, 16 * b + SIMD_PREFETCH_AHEAD, lv, table);
         __m512i row[8];
         __m512 f[3];
-        corners16(points + 3 * 16 * b, lv, row, f);
+        corners16(planes, n, 16 * b, lv, row, f);
         __m512 gx[2] = {_mm512_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm512_sub_ps(one, f[1]), f[1]};
         __m512 gz[2] = {_mm512_sub_ps(one, f[2]), f[2]};
         __m512 acc0 = _mm512_setzero_ps(), acc1 = _mm512_setzero_ps();
@@ -377,7 +401,7 @@ SIMD_TARGET static int64_t forward_level_avx512(const float *points, const float
 
 /* backward_points_level_f32 (bf16_grad 0, grad_out float) or _f32_bf16 (1, uint16_t bits) for F == 2
  * and the points [0, n - n % 16); returns how many points it did. */
-SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, const float *table, const void *grad_out,
+SIMD_TARGET static int64_t backward_points_level_avx512(const float *planes, const float *table, const void *grad_out,
                                                         float *grad_points, int64_t n, int64_t l, int64_t num_levels,
                                                         const level_t *lv, int bf16_grad) {
     const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
@@ -386,10 +410,10 @@ SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, con
     const __m512 sign[2] = {_mm512_set1_ps(-1.0f), one};
     int64_t blocks = n / 16;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) prefetch16(points + 3 * (16 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        if (b + SIMD_PREFETCH_AHEAD / 16 < blocks) prefetch16(planes, n, 16 * b + SIMD_PREFETCH_AHEAD, lv, table);
         __m512i row[8];
         __m512 f[3], g0, g1;
-        corners16(points + 3 * 16 * b, lv, row, f);
+        corners16(planes, n, 16 * b, lv, row, f);
         int64_t first = (16 * b * num_levels + l) * 2;
         if (bf16_grad) {
             __m512i bits = _mm512_i32gather_epi32(out_row, (const int *)((const uint16_t *)grad_out + first), 4);
@@ -416,11 +440,11 @@ SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, con
         _mm512_store_ps(d[1], _mm512_mul_ps(d1, res));
         _mm512_store_ps(d[2], _mm512_mul_ps(d2, res));
         /* As the scalar loop: the clamp passes no gradient outside the cube. */
-        for (int q = 0; q < 16; q++) {
-            const float *p = points + 3 * (16 * b + q);
-            for (int a = 0; a < 3; a++)
-                if (p[a] >= 0.0f && p[a] <= 1.0f) grad_points[3 * (16 * b + q) + a] += d[a][q];
-        }
+        for (int q = 0; q < 16; q++)
+            for (int a = 0; a < 3; a++) {
+                float p = planes[a * n + 16 * b + q];
+                if (p >= 0.0f && p <= 1.0f) grad_points[3 * (16 * b + q) + a] += d[a][q];
+            }
     }
     return 16 * blocks;
 }
@@ -428,13 +452,14 @@ SIMD_TARGET static int64_t backward_points_level_avx512(const float *points, con
 /* ---- AVX2 forward and point gradient: the same steps as the AVX-512 ones, 8 lanes at a time ---- */
 #define AVX2_TARGET __attribute__((target("avx2,fma")))
 
-/* Rows (8 x 8 lanes) and fractions (3 x 8) of points p[0 .. 8), as corners16 for 8 lanes. */
-AVX2_TARGET INLINE void corners8(const float *p, const level_t *lv, __m256i row[8], __m256 frac[3]) {
-    const __m256i xyz = _mm256_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21), one = _mm256_set1_epi32(1);
+/* Rows (8 x 8 lanes) and fractions (3 x 8) of points i .. i + 8, as corners16 for 8 lanes. */
+AVX2_TARGET INLINE void corners8(const float *planes, int64_t n, int64_t i, const level_t *lv, __m256i row[8],
+                                 __m256 frac[3]) {
+    const __m256i one = _mm256_set1_epi32(1);
     const __m256 zero_f = _mm256_setzero_ps(), one_f = _mm256_set1_ps(1.0f), res = _mm256_set1_ps((float)lv->res);
     __m256i c[3];
     for (int a = 0; a < 3; a++) {
-        __m256 v = _mm256_i32gather_ps(p + a, xyz, 4);
+        __m256 v = _mm256_loadu_ps(planes + a * n + i);
         /* max/min return their second operand for NaN: NaN stays NaN, as in clamp01_f32. */
         v = _mm256_min_ps(one_f, _mm256_max_ps(zero_f, v));
         __m256 s = _mm256_mul_ps(v, res);
@@ -488,12 +513,12 @@ AVX2_TARGET INLINE void gather8(const float *table, __m256i row, __m256 *f0, __m
     *f1 = _mm256_castpd_ps(_mm256_permute4x64_pd(_mm256_castps_pd(odd), _MM_SHUFFLE(3, 1, 2, 0)));
 }
 
-/* Requests the corner rows of points p[0 .. 8) of this level. */
-AVX2_TARGET INLINE void prefetch8(const float *p, const level_t *lv, const float *table) {
+/* Requests the corner rows of points i .. i + 8 of this level. */
+AVX2_TARGET INLINE void prefetch8(const float *planes, int64_t n, int64_t i, const level_t *lv, const float *table) {
     __m256i row[8];
     __m256 unused[3];
     int32_t rows[8] __attribute__((aligned(32)));
-    corners8(p, lv, row, unused);
+    corners8(planes, n, i, lv, row, unused);
     for (int k = 0; k < 8; k++) {
         _mm256_store_si256((__m256i *)rows, row[k]);
         for (int q = 0; q < 8; q++) __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
@@ -501,15 +526,15 @@ AVX2_TARGET INLINE void prefetch8(const float *p, const level_t *lv, const float
 }
 
 /* As forward_level_avx512, 8 points at a time: the points [0, n - n % 8). */
-AVX2_TARGET static int64_t forward_level_avx2(const float *points, const float *table, void *out, int64_t n, int64_t l,
+AVX2_TARGET static int64_t forward_level_avx2(const float *planes, const float *table, void *out, int64_t n, int64_t l,
                                               int64_t num_levels, const level_t *lv, int bf16_out) {
     const __m256 one = _mm256_set1_ps(1.0f);
     int64_t blocks = n / 8;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(points + 3 * (8 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table);
         __m256i row[8];
         __m256 f[3];
-        corners8(points + 3 * 8 * b, lv, row, f);
+        corners8(planes, n, 8 * b, lv, row, f);
         __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
         __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
         __m256 acc0 = _mm256_setzero_ps(), acc1 = _mm256_setzero_ps();
@@ -536,7 +561,7 @@ AVX2_TARGET static int64_t forward_level_avx2(const float *points, const float *
 }
 
 /* As backward_points_level_avx512, 8 points at a time: the points [0, n - n % 8). */
-AVX2_TARGET static int64_t backward_points_level_avx2(const float *points, const float *table, const void *grad_out,
+AVX2_TARGET static int64_t backward_points_level_avx2(const float *planes, const float *table, const void *grad_out,
                                                       float *grad_points, int64_t n, int64_t l, int64_t num_levels,
                                                       const level_t *lv, int bf16_grad) {
     const __m256i out_row = _mm256_mullo_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32((int)num_levels));
@@ -544,10 +569,10 @@ AVX2_TARGET static int64_t backward_points_level_avx2(const float *points, const
     const __m256 sign[2] = {_mm256_set1_ps(-1.0f), one};
     int64_t blocks = n / 8;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(points + 3 * (8 * b + SIMD_PREFETCH_AHEAD), lv, table);
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table);
         __m256i row[8];
         __m256 f[3], g0, g1;
-        corners8(points + 3 * 8 * b, lv, row, f);
+        corners8(planes, n, 8 * b, lv, row, f);
         int64_t first = (8 * b * num_levels + l) * 2;
         if (bf16_grad) {
             __m256i bits = _mm256_i32gather_epi32((const int *)((const uint16_t *)grad_out + first), out_row, 4);
@@ -572,11 +597,11 @@ AVX2_TARGET static int64_t backward_points_level_avx2(const float *points, const
         _mm256_store_ps(d[0], _mm256_mul_ps(d0, res));
         _mm256_store_ps(d[1], _mm256_mul_ps(d1, res));
         _mm256_store_ps(d[2], _mm256_mul_ps(d2, res));
-        for (int q = 0; q < 8; q++) {
-            const float *p = points + 3 * (8 * b + q);
-            for (int a = 0; a < 3; a++)
-                if (p[a] >= 0.0f && p[a] <= 1.0f) grad_points[3 * (8 * b + q) + a] += d[a][q];
-        }
+        for (int q = 0; q < 8; q++)
+            for (int a = 0; a < 3; a++) {
+                float p = planes[a * n + 8 * b + q];
+                if (p >= 0.0f && p <= 1.0f) grad_points[3 * (8 * b + q) + a] += d[a][q];
+            }
     }
     return 8 * blocks;
 }
@@ -588,28 +613,28 @@ static int simd_supported(void) {
     return SIMD_SCALAR;
 }
 
-static int64_t simd_forward(int path, const float *points, const float *table, void *out, int64_t n, int64_t l,
+static int64_t simd_forward(int path, const float *planes, const float *table, void *out, int64_t n, int64_t l,
                             int64_t num_levels, const level_t *lv, int bf16_out) {
-    if (path == SIMD_AVX512) return forward_level_avx512(points, table, out, n, l, num_levels, lv, bf16_out);
-    return forward_level_avx2(points, table, out, n, l, num_levels, lv, bf16_out);
+    if (path == SIMD_AVX512) return forward_level_avx512(planes, table, out, n, l, num_levels, lv, bf16_out);
+    return forward_level_avx2(planes, table, out, n, l, num_levels, lv, bf16_out);
 }
 
-static int64_t simd_backward_points(int path, const float *points, const float *table, const void *grad_out,
+static int64_t simd_backward_points(int path, const float *planes, const float *table, const void *grad_out,
                                     float *grad_points, int64_t n, int64_t l, int64_t num_levels, const level_t *lv,
                                     int bf16_grad) {
     if (path == SIMD_AVX512)
-        return backward_points_level_avx512(points, table, grad_out, grad_points, n, l, num_levels, lv, bf16_grad);
-    return backward_points_level_avx2(points, table, grad_out, grad_points, n, l, num_levels, lv, bf16_grad);
+        return backward_points_level_avx512(planes, table, grad_out, grad_points, n, l, num_levels, lv, bf16_grad);
+    return backward_points_level_avx2(planes, table, grad_out, grad_points, n, l, num_levels, lv, bf16_grad);
 }
 
-#define SIMD_FORWARD_F32(path, points, table, out, n, l, num_levels, lv) \
-    simd_forward(path, points, table, out, n, l, num_levels, lv, 0)
-#define SIMD_FORWARD_F32_BF16(path, points, table, out, n, l, num_levels, lv) \
-    simd_forward(path, points, table, out, n, l, num_levels, lv, 1)
-#define SIMD_BACKWARD_POINTS_F32(path, points, table, grad_out, grad_points, n, l, num_levels, lv) \
-    simd_backward_points(path, points, table, grad_out, grad_points, n, l, num_levels, lv, 0)
-#define SIMD_BACKWARD_POINTS_F32_BF16(path, points, table, grad_out, grad_points, n, l, num_levels, lv) \
-    simd_backward_points(path, points, table, grad_out, grad_points, n, l, num_levels, lv, 1)
+#define SIMD_FORWARD_F32(path, planes, table, out, n, l, num_levels, lv) \
+    simd_forward(path, planes, table, out, n, l, num_levels, lv, 0)
+#define SIMD_FORWARD_F32_BF16(path, planes, table, out, n, l, num_levels, lv) \
+    simd_forward(path, planes, table, out, n, l, num_levels, lv, 1)
+#define SIMD_BACKWARD_POINTS_F32(path, planes, table, grad_out, grad_points, n, l, num_levels, lv) \
+    simd_backward_points(path, planes, table, grad_out, grad_points, n, l, num_levels, lv, 0)
+#define SIMD_BACKWARD_POINTS_F32_BF16(path, planes, table, grad_out, grad_points, n, l, num_levels, lv) \
+    simd_backward_points(path, planes, table, grad_out, grad_points, n, l, num_levels, lv, 1)
 #else
 static int simd_supported(void) { return SIMD_SCALAR; }
 #define SIMD_FORWARD_F32(...) 0
@@ -635,6 +660,6 @@ int hashgrid_simd(int request) {
     return simd_requested < supported ? simd_requested : supported;
 }
 
-HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_POINTS_F32)
-HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64, NO_SIMD, NO_SIMD)
-HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16, SIMD_FORWARD_F32_BF16, SIMD_BACKWARD_POINTS_F32_BF16)
+HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_POINTS_F32, coordinate_planes)
+HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64, NO_SIMD, NO_SIMD, NO_PLANES)
+HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16, SIMD_FORWARD_F32_BF16, SIMD_BACKWARD_POINTS_F32_BF16, coordinate_planes)
