@@ -282,16 +282,19 @@ def test_vector_kernels_are_bit_identical_to_the_scalar_loops(path, config, dtyp
         for cap in (path, "scalar"):
             assert hashgrid_fused.simd_path(cap) == cap
             x = points.clone().requires_grad_(True)
+            fused.table.grad = None
             features = fused(x, dtype=dtype)
             features.backward(grad_out)
-            results[cap] = features.detach(), x.grad
+            results[cap] = features.detach(), x.grad, fused.table.grad
     finally:
         hashgrid_fused.simd_path(hashgrid_fused.DEFAULT_SIMD_CAP)
-    (features, point_grad), (scalar_features, scalar_point_grad) = results[path], results["scalar"]
+    (features, point_grad, table_grad), (scalar_features, scalar_point_grad, scalar_table_grad) = results[path], results["scalar"]
     assert bool(features[13].isnan().all()) and not features[14:].isnan().any()
     assert torch.equal(features.view(bits), scalar_features.view(bits))
     assert point_grad[14:].abs().max() > 1e-2 and (point_grad[20:23] == 0).any()  # clamped outside the cube
     assert torch.equal(point_grad.view(torch.int32), scalar_point_grad.view(torch.int32))
+    assert (table_grad != 0).sum() > 1000  # rows many points scatter into, in the scalar loop's order
+    assert torch.equal(table_grad.view(torch.int32), scalar_table_grad.view(torch.int32))
 
 
 def test_simd_environment_variable_caps_the_path_at_load(tmp_path):

@@ -24,8 +24,9 @@
  * backward_points_level_avx512 below; forward 23 against 31 ms for 4096 rays x 48 samples on two
  * cores), with the same operations in the same order as the scalar loops, so their results are
  * bit-identical to them.  They read the points as coordinate planes, made once per call
- * (coordinate_planes).  The table backward stays scalar: its scatter-add, not the corner
- * arithmetic, bounds it, and 16-wide corners did not make it faster. */
+ * (coordinate_planes).  The table backward computes corners and weights 8 points at a time on
+ * either vector path and scatter-adds them point by point in the scalar loop's order
+ * (backward_table_level_avx2). */
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -98,7 +99,7 @@ INLINE uint16_t f32_to_bf16(float f) {
  * planes, table, grad_out, grad_points, n, l, num_levels, lv) do a level for a leading run of points
  * on the vector path simd_serves() chose and return how many (0: none, the scalar loop does all);
  * PLANES(points, n) gives them the points as coordinate planes (NO_PLANES: no vector path). */
-#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_POINTS, PLANES)        \
+#define HASHGRID_KERNELS(T, G, LOAD, STORE, SUFFIX, SIMD_FORWARD, SIMD_BACKWARD_TABLE, SIMD_BACKWARD_POINTS, PLANES) \
     INLINE T clamp01_##SUFFIX(T v) { return v < (T)0 ? (T)0 : (v > (T)1 ? (T)1 : v); }                     \
                                                                                                            \
     /* Cell corner index along one axis and the fraction within the cell.  NaN maps to corner 0 and        \
@@ -205,14 +206,21 @@ INLINE uint16_t f32_to_bf16(float f) {
                                           const int64_t *resolution, const int64_t *offset,                \
                                           const uint8_t *dense, int64_t n, int64_t num_levels,             \
                                           int64_t F, int num_threads, T *grad_table) {                     \
+        int simd = simd_serves(F, offset[num_levels], num_levels);                                         \
+        float *planes = simd ? PLANES(points, n) : NULL;                                                   \
+        if (planes == NULL) simd = SIMD_SCALAR;                                                            \
         _Pragma("omp parallel for schedule(dynamic, 1) num_threads(num_threads)")                          \
         for (int64_t j = 0; j < num_levels; j++) {                                                         \
             int64_t l = num_levels - 1 - j;                                                                \
             level_t lv = make_level(resolution, offset, dense, l);                                         \
             memset(grad_table + offset[l] * F, 0, (size_t)((offset[l + 1] - offset[l]) * F) * sizeof(T));  \
-            if (F == 2) backward_level_##SUFFIX(points, grad_out, grad_table, n, l, num_levels, &lv, 2);   \
-            else backward_level_##SUFFIX(points, grad_out, grad_table, n, l, num_levels, &lv, F);          \
+            int64_t done = simd ? SIMD_BACKWARD_TABLE(planes, grad_out, grad_table, n, l, num_levels, &lv) : 0; \
+            const T *rest = points + 3 * done;                                                             \
+            const G *rest_grad = grad_out + done * num_levels * F;                                         \
+            if (F == 2) backward_level_##SUFFIX(rest, rest_grad, grad_table, n - done, l, num_levels, &lv, 2); \
+            else backward_level_##SUFFIX(rest, rest_grad, grad_table, n - done, l, num_levels, &lv, F);    \
         }                                                                                                  \
+        free(planes);                                                                                      \
     }                                                                                                      \
                                                                                                            \
     INLINE void backward_points_level_##SUFFIX(                                                            \
@@ -514,14 +522,18 @@ AVX2_TARGET INLINE void gather8(const float *table, __m256i row, __m256 *f0, __m
 }
 
 /* Requests the corner rows of points i .. i + 8 of this level. */
-AVX2_TARGET INLINE void prefetch8(const float *planes, int64_t n, int64_t i, const level_t *lv, const float *table) {
+AVX2_TARGET INLINE void prefetch8(const float *planes, int64_t n, int64_t i, const level_t *lv, const float *table,
+                                  int write) {
     __m256i row[8];
     __m256 unused[3];
     int32_t rows[8] __attribute__((aligned(32)));
     corners8(planes, n, i, lv, row, unused);
     for (int k = 0; k < 8; k++) {
         _mm256_store_si256((__m256i *)rows, row[k]);
-        for (int q = 0; q < 8; q++) __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
+        for (int q = 0; q < 8; q++) {
+            if (write) __builtin_prefetch(table + (int64_t)rows[q] * 2, 1, 1);
+            else __builtin_prefetch(table + (int64_t)rows[q] * 2, 0, 1);
+        }
     }
 }
 
@@ -531,7 +543,7 @@ AVX2_TARGET static int64_t forward_level_avx2(const float *planes, const float *
     const __m256 one = _mm256_set1_ps(1.0f);
     int64_t blocks = n / 8;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table);
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table, 0);
         __m256i row[8];
         __m256 f[3];
         corners8(planes, n, 8 * b, lv, row, f);
@@ -560,6 +572,47 @@ AVX2_TARGET static int64_t forward_level_avx2(const float *planes, const float *
     return 8 * blocks;
 }
 
+/* backward_level_f32 (bf16_grad 0) or backward_level_f32_bf16 (1) for the points [0, n - n % 8): corners
+ * and weights 8 points at a time, then the scatter-add point by point, corner by corner, in the scalar
+ * loop's order (so the same sums).  Serves the AVX-512 path too: 16-wide corners did not make it faster. */
+AVX2_TARGET static int64_t backward_table_level_avx2(const float *planes, const void *grad_out, float *grad_table,
+                                                     int64_t n, int64_t l, int64_t num_levels, const level_t *lv,
+                                                     int bf16_grad) {
+    const __m256 one = _mm256_set1_ps(1.0f);
+    int64_t blocks = n / 8;
+    for (int64_t b = 0; b < blocks; b++) {
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, grad_table, 1);
+        __m256i row[8];
+        __m256 f[3];
+        corners8(planes, n, 8 * b, lv, row, f);
+        __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
+        __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
+        int32_t rows[8][8] __attribute__((aligned(32)));
+        float w[8][8] __attribute__((aligned(32)));
+        for (int k = 0; k < 8; k++) {
+            _mm256_store_si256((__m256i *)rows[k], row[k]);
+            _mm256_store_ps(w[k], _mm256_mul_ps(_mm256_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]));
+        }
+        for (int q = 0; q < 8; q++) {
+            int64_t first = ((8 * b + q) * num_levels + l) * 2;
+            float g0, g1;
+            if (bf16_grad) {
+                g0 = bf16_to_f32(((const uint16_t *)grad_out)[first]);
+                g1 = bf16_to_f32(((const uint16_t *)grad_out)[first + 1]);
+            } else {
+                g0 = ((const float *)grad_out)[first];
+                g1 = ((const float *)grad_out)[first + 1];
+            }
+            for (int k = 0; k < 8; k++) {
+                float *t = grad_table + (int64_t)rows[k][q] * 2;
+                t[0] += w[k][q] * g0;
+                t[1] += w[k][q] * g1;
+            }
+        }
+    }
+    return 8 * blocks;
+}
+
 /* As backward_points_level_avx512, 8 points at a time: the points [0, n - n % 8). */
 AVX2_TARGET static int64_t backward_points_level_avx2(const float *planes, const float *table, const void *grad_out,
                                                       float *grad_points, int64_t n, int64_t l, int64_t num_levels,
@@ -569,7 +622,7 @@ AVX2_TARGET static int64_t backward_points_level_avx2(const float *planes, const
     const __m256 sign[2] = {_mm256_set1_ps(-1.0f), one};
     int64_t blocks = n / 8;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table);
+        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table, 0);
         __m256i row[8];
         __m256 f[3], g0, g1;
         corners8(planes, n, 8 * b, lv, row, f);
@@ -631,6 +684,10 @@ static int64_t simd_backward_points(int path, const float *planes, const float *
     simd_forward(path, planes, table, out, n, l, num_levels, lv, 0)
 #define SIMD_FORWARD_F32_BF16(path, planes, table, out, n, l, num_levels, lv) \
     simd_forward(path, planes, table, out, n, l, num_levels, lv, 1)
+#define SIMD_BACKWARD_TABLE_F32(planes, grad_out, grad_table, n, l, num_levels, lv) \
+    backward_table_level_avx2(planes, grad_out, grad_table, n, l, num_levels, lv, 0)
+#define SIMD_BACKWARD_TABLE_F32_BF16(planes, grad_out, grad_table, n, l, num_levels, lv) \
+    backward_table_level_avx2(planes, grad_out, grad_table, n, l, num_levels, lv, 1)
 #define SIMD_BACKWARD_POINTS_F32(path, planes, table, grad_out, grad_points, n, l, num_levels, lv) \
     simd_backward_points(path, planes, table, grad_out, grad_points, n, l, num_levels, lv, 0)
 #define SIMD_BACKWARD_POINTS_F32_BF16(path, planes, table, grad_out, grad_points, n, l, num_levels, lv) \
@@ -640,6 +697,8 @@ static int simd_supported(void) { return SIMD_SCALAR; }
 #define SIMD_FORWARD_F32(...) 0
 #define SIMD_FORWARD_F32_BF16(...) 0
 #define SIMD_BACKWARD_POINTS_F32(...) 0
+#define SIMD_BACKWARD_TABLE_F32(...) 0
+#define SIMD_BACKWARD_TABLE_F32_BF16(...) 0
 #define SIMD_BACKWARD_POINTS_F32_BF16(...) 0
 #endif
 #define NO_SIMD(...) 0
@@ -660,6 +719,8 @@ int hashgrid_simd(int request) {
     return simd_requested < supported ? simd_requested : supported;
 }
 
-HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_POINTS_F32, coordinate_planes)
-HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64, NO_SIMD, NO_SIMD, NO_PLANES)
-HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16, SIMD_FORWARD_F32_BF16, SIMD_BACKWARD_POINTS_F32_BF16, coordinate_planes)
+HASHGRID_KERNELS(float, float, AS_IS, AS_IS, f32, SIMD_FORWARD_F32, SIMD_BACKWARD_TABLE_F32, SIMD_BACKWARD_POINTS_F32,
+                 coordinate_planes)
+HASHGRID_KERNELS(double, double, AS_IS, AS_IS, f64, NO_SIMD, NO_SIMD, NO_SIMD, NO_PLANES)
+HASHGRID_KERNELS(float, uint16_t, bf16_to_f32, f32_to_bf16, f32_bf16, SIMD_FORWARD_F32_BF16, SIMD_BACKWARD_TABLE_F32_BF16,
+                 SIMD_BACKWARD_POINTS_F32_BF16, coordinate_planes)
