@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import platform
 import shutil
@@ -19,10 +20,13 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+
+log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("_kernels") / "hashgrid.c"
 """The kernel's C source."""
@@ -38,17 +42,21 @@ SIMD_PATHS = ("scalar", "avx2", "avx512")
 """The kernel's paths for float tables with two features per level, narrowest first (the C kernel's
 ``SIMD_SCALAR``, ``SIMD_AVX2``, ``SIMD_AVX512``); the widest the CPU runs up to a cap serves."""
 
-DEFAULT_SIMD_CAP = "avx2"
-"""The cap in force unless asked otherwise: AVX-512 is opt-in.  On the 2-core Xeon (AVX-512, AMX) of
-the development machines, 2^17 points at the default grid took 25.5 ms forward on the AVX2 path,
-38.3 ms scalar and 42.4 ms with AVX-512 (forward+backward 78.5 / 91.0 / 91.0 ms; benchmark.py,
-medians of 7): its 16-wide gathers were slower than 8-wide ones, as Intel's gather microcode
-mitigation (Downfall, 2023) makes them on many CPUs.  The paths are bit-identical, so the choice
+AUTO = "auto"
+"""The cap that picks, when the kernel loads, the faster of the vector paths this CPU runs
+(:func:`fastest_path`).  Which is faster depends on the CPU, not on its flags: on the 2-core Xeon
+(AVX-512, AMX) of earlier development machines, 2^17 points at the default grid took 25.5 ms forward
+on the AVX2 path and 42.4 ms with AVX-512 (its 16-wide gathers slowed by Intel's gather microcode
+mitigation, Downfall, 2023); on the 2-core AMD EPYC (AVX-512) of later ones, 16.3 against 25.6 ms
+(benchmark.py), and a 320x240 render took 0.91x as long.  The paths are bit-identical, so the choice
 changes speed only."""
 
+DEFAULT_SIMD_CAP = AUTO
+"""The cap in force unless asked otherwise."""
+
 SIMD_ENV = "NERFSLAM_HASHGRID_SIMD"
-"""Environment variable that sets the cap when the kernel loads (``scalar``, ``avx2``, ``avx512``):
-how a machine with AVX-512 tests and measures what a CPU without it runs, or opts in to AVX-512."""
+"""Environment variable that sets the cap when the kernel loads (``scalar``, ``avx2``, ``avx512`` or
+``auto``): how a machine with AVX-512 tests and measures what a CPU without it runs."""
 
 KERNEL_DTYPES = (torch.float32, torch.float64)
 """Table/point dtypes the kernel is built for."""
@@ -137,28 +145,72 @@ def load_kernel() -> ctypes.CDLL | None:
                 raise RuntimeError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r})")
             lib = ctypes.CDLL(str(_build_cached(compiler)))
             _declare(lib)
-            lib.hashgrid_simd(_path_index(os.environ.get(SIMD_ENV) or DEFAULT_SIMD_CAP, SIMD_ENV))
+            cap = os.environ.get(SIMD_ENV) or DEFAULT_SIMD_CAP
+            _check_cap(cap, SIMD_ENV)
+            lib.hashgrid_simd(SIMD_PATHS.index(_auto_path(lib) if cap == AUTO else cap))
         except (OSError, RuntimeError, AttributeError) as exc:
             error = str(exc)
         _state["lib"], _state["error"] = lib, error
         return lib
 
 
-def _path_index(name: str, source: str) -> int:
-    if name not in SIMD_PATHS:
-        raise ValueError(f"{source}: expected one of {', '.join(SIMD_PATHS)}, got {name!r}")
-    return SIMD_PATHS.index(name)
+def _check_cap(name: str, source: str) -> None:
+    if name not in (*SIMD_PATHS, AUTO):
+        raise ValueError(f"{source}: expected one of {', '.join((*SIMD_PATHS, AUTO))}, got {name!r}")
+
+
+def _auto_path(lib: ctypes.CDLL) -> str:
+    """:func:`fastest_path`, timed once per process."""
+    if "fastest" not in _state:
+        _state["fastest"] = fastest_path(lib)
+    return _state["fastest"]  # type: ignore[return-value]
+
+
+def fastest_path(lib: ctypes.CDLL, points: int = 2**15, repeats: int = 5) -> str:
+    """The vector path this CPU runs that computes a forward fastest (one thread; medians of
+    ``repeats``, the paths interleaved), at ``points`` random points of a grid of the default's 16
+    levels of 16-2048 cells per axis, hashed into 2^16 rows each (8 MiB, so that the gathers leave the
+    caches as the default grid's do); ``"scalar"`` where the CPU runs no vector path.  Takes ~0.1 s;
+    leaves the kernel capped at the widest path."""
+    widest = lib.hashgrid_simd(len(SIMD_PATHS) - 1)
+    candidates = list(SIMD_PATHS[1 : widest + 1])
+    if len(candidates) <= 1:
+        return candidates[0] if candidates else "scalar"
+    generator = torch.Generator().manual_seed(0)
+    resolutions = [round(16 * 128 ** (level / 15)) for level in range(16)]
+    layout = LevelLayout.of(tuple(resolutions), tuple(range(0, 17 * 2**16, 2**16)), (False,) * 16)
+    table = torch.rand(16 * 2**16, 2, generator=generator)
+    x = torch.rand(points, 3, generator=generator)
+    out = torch.empty(points, 32, dtype=torch.bfloat16)
+    seconds: dict[str, list[float]] = {path: [] for path in candidates}
+    for _ in range(repeats):
+        for path in candidates:
+            lib.hashgrid_simd(SIMD_PATHS.index(path))
+            start = time.perf_counter()
+            lib.hashgrid_forward_f32_bf16(x.data_ptr(), table.data_ptr(), layout.resolution.data_ptr(),
+                                          layout.offset.data_ptr(), layout.dense.data_ptr(), points, 16, 2, 1,
+                                          out.data_ptr())
+            seconds[path].append(time.perf_counter() - start)
+    lib.hashgrid_simd(widest)
+    median = {path: sorted(times)[len(times) // 2] for path, times in seconds.items()}
+    fastest = min(median, key=median.get)
+    log.info("hash-grid kernel: the %s path (forward %s, one thread, timed at load)", fastest,
+             ", ".join(f"{path} {1000 * t:.1f} ms" for path, t in median.items()))
+    return fastest
 
 
 def simd_path(cap: str | None = None) -> str:
     """The path that serves float tables with 2 features per level (vector paths are bit-identical to
     the scalar loops): the widest this CPU runs up to the cap (:data:`DEFAULT_SIMD_CAP`, or
-    :data:`SIMD_ENV`), or up to ``cap`` when given, which then stays in force (tests, benchmarks).
-    ``"scalar"`` without a kernel."""
+    :data:`SIMD_ENV`), or up to ``cap`` when given, which then stays in force (tests, benchmarks;
+    :data:`AUTO`: the path chosen at load).  ``"scalar"`` without a kernel."""
     lib = load_kernel()
     if lib is None:
         return "scalar"
-    return SIMD_PATHS[lib.hashgrid_simd(-1 if cap is None else _path_index(cap, "simd_path"))]
+    if cap is not None:
+        _check_cap(cap, "simd_path")
+        cap = _auto_path(lib) if cap == AUTO else cap
+    return SIMD_PATHS[lib.hashgrid_simd(-1 if cap is None else SIMD_PATHS.index(cap))]
 
 
 def simd_paths() -> tuple[str, ...]:

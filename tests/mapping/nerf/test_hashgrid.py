@@ -2,6 +2,7 @@
 
 import os
 import pickle
+import time
 import warnings
 
 import pytest
@@ -308,4 +309,36 @@ def test_simd_environment_variable_caps_the_path_at_load(tmp_path):
     assert capped == "scalar" and widest == hashgrid_fused.simd_paths()[-1]
     env[hashgrid_fused.SIMD_ENV] = "avx3"
     result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert result.returncode != 0 and f"{hashgrid_fused.SIMD_ENV}: expected one of scalar, avx2, avx512" in result.stderr
+    assert result.returncode != 0 and f"{hashgrid_fused.SIMD_ENV}: expected one of scalar, avx2, avx512, auto" in result.stderr
+
+
+class _TimedKernel:
+    """Stands in for the kernel library in :func:`hashgrid_fused.fastest_path`: runs paths up to
+    ``widest`` and spends ``seconds[path]`` in a forward."""
+
+    def __init__(self, widest: int, seconds: dict[str, float]):
+        self.widest, self.seconds, self.cap = widest, seconds, widest
+
+    def hashgrid_simd(self, request: int) -> int:
+        self.cap = min(request, self.widest) if request >= 0 else self.cap
+        return self.cap
+
+    def hashgrid_forward_f32_bf16(self, *args) -> None:
+        time.sleep(self.seconds[hashgrid_fused.SIMD_PATHS[self.cap]])
+
+
+@pytest.mark.parametrize("seconds, fastest", [({"avx2": 0.002, "avx512": 0.006}, "avx2"),
+                                              ({"avx2": 0.006, "avx512": 0.002}, "avx512")])
+def test_auto_cap_picks_the_vector_path_that_is_faster_here(seconds, fastest):
+    assert hashgrid_fused.fastest_path(_TimedKernel(2, seconds), points=64) == fastest
+    assert hashgrid_fused.fastest_path(_TimedKernel(1, seconds), points=64) == "avx2"  # the only vector path
+    assert hashgrid_fused.fastest_path(_TimedKernel(0, seconds), points=64) == "scalar"
+
+
+def test_auto_cap_serves_a_path_this_cpu_runs():
+    try:
+        assert hashgrid_fused.simd_path(hashgrid_fused.AUTO) in hashgrid_fused.simd_paths()
+    finally:
+        hashgrid_fused.simd_path(hashgrid_fused.DEFAULT_SIMD_CAP)
+    with pytest.raises(ValueError, match="simd_path: expected one of scalar, avx2, avx512, auto"):
+        hashgrid_fused.simd_path("avx3")
