@@ -176,9 +176,10 @@ def fastest_path(lib: ctypes.CDLL, points: int = 2**15, repeats: int = 5) -> str
     candidates = list(SIMD_PATHS[1 : widest + 1])
     if len(candidates) <= 1:
         return candidates[0] if candidates else "scalar"
+    from nerfslam.mapping.nerf.hashgrid import level_resolutions  # (it imports this module)
+
     generator = torch.Generator().manual_seed(0)
-    resolutions = [round(16 * 128 ** (level / 15)) for level in range(16)]
-    layout = LevelLayout.of(tuple(resolutions), tuple(range(0, 17 * 2**16, 2**16)), (False,) * 16)
+    layout = LevelLayout.of(level_resolutions(16, 16, 2048), tuple(range(0, 17 * 2**16, 2**16)), (False,) * 16)
     table = torch.rand(16 * 2**16, 2, generator=generator)
     x = torch.rand(points, 3, generator=generator)
     out = torch.empty(points, 32, dtype=torch.bfloat16)
@@ -187,9 +188,8 @@ def fastest_path(lib: ctypes.CDLL, points: int = 2**15, repeats: int = 5) -> str
         for path in candidates:
             lib.hashgrid_simd(SIMD_PATHS.index(path))
             start = time.perf_counter()
-            lib.hashgrid_forward_f32_bf16(x.data_ptr(), table.data_ptr(), layout.resolution.data_ptr(),
-                                          layout.offset.data_ptr(), layout.dense.data_ptr(), points, 16, 2, 1,
-                                          out.data_ptr())
+            _call("forward", (torch.float32, torch.bfloat16), x, table, layout=layout, n=points, features=2,
+                  result=out, num_threads=1, lib=lib)
             seconds[path].append(time.perf_counter() - start)
     lib.hashgrid_simd(widest)
     median = {path: sorted(times)[len(times) // 2] for path, times in seconds.items()}
@@ -258,8 +258,10 @@ def _threads(n: int, num_levels: int) -> int:
 
 
 def _call(kind: str, dtypes: tuple[torch.dtype, torch.dtype], *tensors: torch.Tensor, layout: LevelLayout, n: int,
-          features: int, result: torch.Tensor, num_threads: int) -> None:
-    lib = load_kernel()
+          features: int, result: torch.Tensor, num_threads: int, lib: ctypes.CDLL | None = None) -> None:
+    """The kernel ``kind`` for ``dtypes`` on ``tensors``, into ``result``; ``lib`` the library (default
+    :func:`load_kernel`'s, which :func:`fastest_path` cannot ask for while it loads)."""
+    lib = lib or load_kernel()
     if lib is None:
         raise RuntimeError(f"fused hash-grid kernel unavailable: {kernel_error()}")
     num_levels = layout.resolution.numel()

@@ -537,24 +537,33 @@ AVX2_TARGET INLINE void prefetch8(const float *planes, int64_t n, int64_t i, con
     }
 }
 
+/* Block b of 8 points (of blocks): its corner rows and their trilinear weights (as weights_f32), the
+ * block SIMD_PREFETCH_AHEAD points ahead requested (for writing when write). */
+AVX2_TARGET INLINE void block8(const float *planes, int64_t n, int64_t b, int64_t blocks, const level_t *lv,
+                               const float *table, int write, __m256i row[8], __m256 w[8]) {
+    const __m256 one = _mm256_set1_ps(1.0f);
+    if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table, write);
+    __m256 f[3];
+    corners8(planes, n, 8 * b, lv, row, f);
+    __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
+    __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
+    for (int k = 0; k < 8; k++) w[k] = _mm256_mul_ps(_mm256_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]);
+}
+
 /* As forward_level_avx512, 8 points at a time: the points [0, n - n % 8). */
 AVX2_TARGET static int64_t forward_level_avx2(const float *planes, const float *table, void *out, int64_t n, int64_t l,
                                               int64_t num_levels, const level_t *lv, int bf16_out) {
-    const __m256 one = _mm256_set1_ps(1.0f);
     int64_t blocks = n / 8;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, table, 0);
         __m256i row[8];
-        __m256 f[3];
-        corners8(planes, n, 8 * b, lv, row, f);
-        __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
-        __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
+        __m256 w[8];
+        block8(planes, n, b, blocks, lv, table, 0, row, w);
         __m256 acc0 = _mm256_setzero_ps(), acc1 = _mm256_setzero_ps();
         for (int k = 0; k < 8; k++) {
-            __m256 w = _mm256_mul_ps(_mm256_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]), t0, t1;
+            __m256 t0, t1;
             gather8(table, row[k], &t0, &t1);
-            acc0 = _mm256_add_ps(acc0, _mm256_mul_ps(w, t0));
-            acc1 = _mm256_add_ps(acc1, _mm256_mul_ps(w, t1));
+            acc0 = _mm256_add_ps(acc0, _mm256_mul_ps(w[k], t0));
+            acc1 = _mm256_add_ps(acc1, _mm256_mul_ps(w[k], t1));
         }
         int64_t first = (8 * b * num_levels + l) * 2, stride = num_levels * 2;
         if (bf16_out) {
@@ -578,20 +587,16 @@ AVX2_TARGET static int64_t forward_level_avx2(const float *planes, const float *
 AVX2_TARGET static int64_t backward_table_level_avx2(const float *planes, const void *grad_out, float *grad_table,
                                                      int64_t n, int64_t l, int64_t num_levels, const level_t *lv,
                                                      int bf16_grad) {
-    const __m256 one = _mm256_set1_ps(1.0f);
     int64_t blocks = n / 8;
     for (int64_t b = 0; b < blocks; b++) {
-        if (b + SIMD_PREFETCH_AHEAD / 8 < blocks) prefetch8(planes, n, 8 * b + SIMD_PREFETCH_AHEAD, lv, grad_table, 1);
         __m256i row[8];
-        __m256 f[3];
-        corners8(planes, n, 8 * b, lv, row, f);
-        __m256 gx[2] = {_mm256_sub_ps(one, f[0]), f[0]}, gy[2] = {_mm256_sub_ps(one, f[1]), f[1]};
-        __m256 gz[2] = {_mm256_sub_ps(one, f[2]), f[2]};
+        __m256 weight[8];
+        block8(planes, n, b, blocks, lv, grad_table, 1, row, weight);
         int32_t rows[8][8] __attribute__((aligned(32)));
         float w[8][8] __attribute__((aligned(32)));
         for (int k = 0; k < 8; k++) {
             _mm256_store_si256((__m256i *)rows[k], row[k]);
-            _mm256_store_ps(w[k], _mm256_mul_ps(_mm256_mul_ps(gx[k & 1], gy[(k >> 1) & 1]), gz[k >> 2]));
+            _mm256_store_ps(w[k], weight[k]);
         }
         for (int q = 0; q < 8; q++) {
             int64_t first = ((8 * b + q) * num_levels + l) * 2;
