@@ -3,8 +3,9 @@ prints one JSON object: the tracker's ATE and frames per second (time inside the
 every pose and depth it sent is finite (a packet's valid depths have finite variances), its depth
 metrics as a run reports them, the error against the predicted sigma per tenth of the pixels, with
 each tenth's share of the weighted depth loss's weights
-(:func:`nerfslam.eval.tracker_depth.uncertainty_deciles`), and how far each keyframe's depth scale
-strays from the map's (:func:`nerfslam.eval.tracker_depth.keyframe_scale_drift`).
+(:func:`nerfslam.eval.tracker_depth.uncertainty_deciles`), how far each keyframe's depth scale
+strays from the map's (:func:`nerfslam.eval.tracker_depth.keyframe_scale_drift`), and the error per
+quarter of the pixels by ground-truth depth, nearest first (:func:`nerfslam.eval.tracker_depth.errors_by_depth`).
 
     python experiments/depth_calibration.py                               # conf/slam.yaml: diorama
     python experiments/depth_calibration.py conf/slam.yaml dataset.scene=gallery
@@ -35,7 +36,8 @@ from nerfslam.engine.frame_stream import FrameStream
 from nerfslam.engine.run import set_threads
 from nerfslam.engine.tracking_feed import tracking_events
 from nerfslam.eval.protocols import Evaluator
-from nerfslam.eval.tracker_depth import keyframe_depths, keyframe_scale_drift, tracker_depth_metrics, uncertainty_deciles
+from nerfslam.eval.tracker_depth import (errors_by_depth, keyframe_depths, keyframe_scale_drift, tracker_depth_metrics,
+                                         uncertainty_deciles)
 from nerfslam.tracking.dense_ba import DenseBATracker
 
 REPO = Path(__file__).resolve().parents[1]
@@ -77,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         "calibration": uncertainty_deciles(depths, sequence.ground_truth, sim3.scale,
                                            getattr(cfg.mapper, "depth_variance_floor", 0.0)),
         "scale_drift": keyframe_scale_drift(depths, sequence.ground_truth, sim3.scale),
+        "by_depth": errors_by_depth(depths, sequence.ground_truth, sim3.scale),
     }
     print(json.dumps(report, indent=1))
     return 0

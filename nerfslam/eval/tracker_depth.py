@@ -137,6 +137,36 @@ def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weigh
     return {k: np.asarray(v) for k, v in rows.items()}
 
 
+def errors_by_depth(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float, bins: int = 4) -> list[dict]:
+    """The tracker's depth error per ``bins`` groups of equal pixel count, from the nearest ground
+    truth to the farthest: where in depth the error lies, and its sign (a low-parallax background
+    that the BA leaves near its start is too near, ``median_ratio < 1``, whatever its sigma says).
+
+    Args:
+        depths, ground_truth, scale: as :func:`tracker_depth_metrics`.
+
+    Returns:
+        One dict per group, nearest first: ``gt_m`` ``[low, high]`` (its ground-truth depths, metres),
+        ``share`` of the pixels, ``median_error_cm`` (absolute), ``median_ratio`` (tracker depth over
+        ground truth) and ``median_sigma_cm``; ``[]`` when no pixel can be compared.
+    """
+    parts = list(_keyframe_pixels(depths, ground_truth, scale))
+    if not parts or not sum(len(gt) for _, gt, _, _ in parts):
+        return []
+    depth, gt, sigma = (np.concatenate(column) for column in list(zip(*parts))[:3])
+    edges = np.unique(np.quantile(gt, np.linspace(0, 1, bins + 1)))
+    which = np.clip(np.searchsorted(edges, gt, side="right") - 1, 0, max(len(edges) - 2, 0))
+    groups = []
+    for b in range(max(len(edges) - 1, 1)):
+        inside = which == b
+        if inside.any():
+            groups.append({"gt_m": [float(gt[inside].min()), float(gt[inside].max())], "share": float(inside.mean()),
+                           "median_error_cm": float(np.median(np.abs(depth[inside] - gt[inside])) * 100),
+                           "median_ratio": float(np.median(depth[inside] / gt[inside])),
+                           "median_sigma_cm": float(np.median(sigma[inside]) * 100)})
+    return groups
+
+
 def uncertainty_deciles(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float,
                         variance_floor: float = 0.0) -> dict:
     """Calibration of the predicted depth sigma per tenth of the pixels sorted by it, and what the

@@ -274,3 +274,26 @@ def test_keyframe_scale_drift_recovers_each_keyframes_scale_and_what_it_costs_th
     plain = tracker_depth_metrics(depths, truth, scale=2.0)["depth_uncertainty"]["within_1sigma"]
     assert plain < 0.45
     assert keyframe_scale_drift({}, truth, scale=1.0) == {}
+
+
+def test_errors_by_depth_find_a_background_left_too_near():
+    import numpy as np
+
+    from nerfslam.eval.tracker_depth import errors_by_depth
+
+    rng = np.random.default_rng(3)
+    gt = np.repeat(np.linspace(1.0, 4.0, 80)[None, :], 60, axis=0)  # depth grows to the right
+    truth = type("GT", (), {"depth": lambda self, i: gt})()
+    depth = gt + 0.01 * rng.standard_normal(gt.shape)
+    far = gt > 2.5
+    depth[far] = 0.5 * gt[far]  # the far half at half its depth, as a BA that never moved it
+    sigma = np.full(gt.shape, 0.02)
+    groups = errors_by_depth({0: (depth / 2, (sigma / 2) ** 2)}, truth, scale=2.0)  # half-metre map units
+    assert len(groups) == 4 and sum(g["share"] for g in groups) == pytest.approx(1.0)
+    assert [g["gt_m"][0] for g in groups] == sorted(g["gt_m"][0] for g in groups)  # nearest first
+    near, farthest = groups[0], groups[-1]
+    assert near["median_ratio"] == pytest.approx(1.0, abs=0.01) and near["median_error_cm"] < 2
+    assert farthest["median_ratio"] == pytest.approx(0.5, abs=0.01)
+    assert farthest["median_error_cm"] == pytest.approx(50 * np.median(gt[gt >= groups[-1]["gt_m"][0]]), rel=0.01)
+    assert near["median_sigma_cm"] == pytest.approx(2.0)
+    assert errors_by_depth({0: (np.zeros_like(gt), np.full_like(gt, np.inf))}, truth, 1.0) == []
