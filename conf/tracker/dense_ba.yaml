@@ -7,7 +7,8 @@ window: 8               # keyframes in the optimised window
 fixed_keyframes: 4      # poses of the window's oldest 4 held fixed in its BA (they carry the scale on)
 neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors
 seeded_neighbors: 0     # ... and to this many before those, DIS seeded by the poses' and depths' prediction
-fill_smoothness: 0.0    # edge-aware smoothing that fills the depths the flow left weak (weight / median information; 0: off)
+fill_smoothness: 0.0    # edge-aware fill of the depths the flow left weak (weight / median information; 0: off; 1 lowered the
+                        # mean depth error on all ten benchmark scenes, not on the TUM clip: DenseBAConfig.fill_smoothness)
 global_ba: true         # at the end, one BA over every keyframe, with loop edges between keyframes a window apart or more
 loop_edges: 2           # ... to at most 2 earlier keyframes per keyframe
 loop_min_overlap: 0.5   # ... that see at least half of its pixels

@@ -101,13 +101,27 @@ class DenseBAConfig(ComponentConfig):
     fill_smoothness: float = 0.0
     """Edge-aware fill of the packets' depths where the flow measured little, after the BA
     (:mod:`nerfslam.tracking.depth_fill`): the smoothness weight over the median information; 0
-    sends the BA's depths as they are.  It smooths the whole map along the image: only pixels well
-    above the median information keep their own values.  At 10 (``depth_calibration``, one
-    thread) the mean depth error fell on all 10 benchmark scenes (diorama 15.9 -> 14.0 cm, lounge
-    94.1 -> 24.0, kitchen 26.8 -> 20.7, gallery 34.0 -> 27.6) and ``within_1sigma`` rose on all 10
-    (diorama 0.66 -> 0.73, library 0.29 -> 0.35); the TUM clip's got worse (median 36.7 -> 44.7
-    cm), and the tracker made 26-34 % fewer frames/s (diorama 17.9 -> 13.2).  Those figures are with
-    half-resolution flow; with the full-resolution default it is unmeasured, so the default stays 0."""
+    sends the BA's depths as they are. The fill reaches every pixel, and a pixel at the median
+    information in a flat region keeps ``1 / (1 + 4 fill_smoothness)`` of its own value: 10 smooths
+    the whole map along the image, 1 mostly what the flow left weak. The BA never sees the filled
+    depths, so poses and ATE do not change. With the full-resolution flow (``depth_calibration
+    conf/slam.yaml``, one thread, 2026-12-21), 0 / 0.1 / 1 gave mean depth errors of diorama 10.89 /
+    9.78 / 8.60 cm, lounge 20.23 / 10.05 / 9.63, kitchen 19.85 / 18.15 / 16.76, gallery 14.95 /
+    14.27 / 12.51, office 17.16 / 16.87 / 15.70, bedroom 16.09 / 15.81 / 14.95, studio 14.63 / 14.35
+    / 13.38, attic 11.83 / 11.18 / 11.38, library 8.34 / 7.77 / 7.63, workshop 5.23 / 4.61 / 4.37:
+    lower on all ten at 1. ``within_1sigma`` rose on all ten at 1 (bedroom 0.47 -> 0.51, studio 0.49
+    -> 0.57; diorama 0.82 -> 0.86 and lounge 0.81 -> 0.87 went past 0.85); the Spearman of sigma
+    against error fell on five (workshop 0.37 -> 0.32, studio 0.35 -> 0.33) and rose on five. The
+    TUM clip (640x480) got worse: median 24.7 / 25.9 / 27.4 cm, mean 87.2 / 87.4 / 88.3,
+    ``within_1sigma`` 0.45 / 0.44 / 0.43. At 1 the fill took 4.3 s of diorama's 41.6 s of tracking
+    (py-spy; ~15 ms per keyframe and packet on the 80x60 grid). In the depth ablation on diorama at
+    800 iterations each (``trainer.max_time_s=0 trainer.max_steps=800``), 1 lowered the NeRF's train
+    Depth L1 from 10.53 to 8.53 cm with raw depth and from 8.97 to 7.68 with weighted depth
+    (held-out 10.19 -> 8.00, 8.43 -> 7.19), and weighted PSNR from 33.71 to 34.02 dB; weighted over
+    raw went from 0.85x to 0.90x, since the fill mends mostly the pixels that weighting already
+    discounts. So 1 is the candidate default for the regenerated reference results; it stays 0 until
+    then, because the committed runs' hashes are those of 0, and because the one real clip got
+    worse."""
     global_ba: bool = True
     """At the end of the sequence, one BA over every keyframe (those that left the window are kept,
     with their depths and edges) and over loop edges between keyframes that never shared a window
