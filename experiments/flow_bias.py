@@ -26,6 +26,7 @@ import torch
 from nerfslam.config.sweep import load_experiment
 from nerfslam.engine.assembly import build_tracking
 from nerfslam.engine.run import set_threads
+from nerfslam.eval.tracker_depth import equal_count_bins
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.tracking.dense_ba import DenseBATracker
 
@@ -63,11 +64,10 @@ def parallax_errors(flow: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
 def grouped(error: np.ndarray, parallax: np.ndarray, depth: np.ndarray, confidence: np.ndarray) -> list[dict]:
     """:func:`parallax_errors` of pixels ``(N,)`` grouped by quarters of ``depth`` (nearest first) and
     by ``confidence`` at or below / above its median (see the module docstring)."""
-    edges = np.quantile(depth, [0.25, 0.5, 0.75])
-    quarter = np.searchsorted(edges, depth, side="right")
+    quarter = equal_count_bins(depth, 4)
     confident = confidence > np.median(confidence)
     groups = []
-    for q in range(4):
+    for q in range(quarter.max() + 1):
         for high in (False, True):
             m = (quarter == q) & (confident == high)
             if not m.any():

@@ -96,6 +96,13 @@ def keyframe_scale_drift(depths: dict[int, tuple[np.ndarray, np.ndarray]], groun
             "ratio_max": max(ratios), "within_1sigma_rescaled": within / pixels}
 
 
+def equal_count_bins(values: np.ndarray, bins: int) -> np.ndarray:
+    """Bin index ``(N,)`` of each of ``values (N,)`` among ``bins`` bins of equal count (quantiles of
+    the values), 0 the lowest; equal quantiles merge, so there may be fewer bins."""
+    edges = np.unique(np.quantile(values, np.linspace(0, 1, bins + 1)))
+    return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, max(len(edges) - 2, 0))
+
+
 def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weights: np.ndarray | None = None
                      ) -> dict[str, np.ndarray]:
     """Errors grouped by predicted sigma into ``bins`` bins of equal count (quantiles of sigma).
@@ -120,10 +127,9 @@ def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weigh
         if weights.shape != sigma.shape:
             raise ValueError(f"calibration_bins: weights {weights.shape} must match sigma {sigma.shape}")
         keys.append("weight_share")
-    edges = np.unique(np.quantile(sigma, np.linspace(0, 1, bins + 1)))
-    which = np.clip(np.searchsorted(edges, sigma, side="right") - 1, 0, max(len(edges) - 2, 0))
+    which = equal_count_bins(sigma, bins)
     rows: dict[str, list[float]] = {k: [] for k in keys}
-    for b in range(max(len(edges) - 1, 1)):
+    for b in range(which.max() + 1):
         s, e = sigma[which == b], error[which == b]
         if s.size == 0:
             continue
@@ -139,8 +145,9 @@ def calibration_bins(sigma: np.ndarray, error: np.ndarray, bins: int = 10, weigh
 
 def errors_by_depth(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_truth, scale: float, bins: int = 4) -> list[dict]:
     """The tracker's depth error per ``bins`` groups of equal pixel count, from the nearest ground
-    truth to the farthest: where in depth the error lies, and its sign (a low-parallax background
-    that the BA leaves near its start is too near, ``median_ratio < 1``, whatever its sigma says).
+    truth to the farthest: where in depth the error lies, and its sign (``median_ratio < 1``: too
+    near, as a low-texture background whose flow DIS fills in from nearer surfaces comes out,
+    whatever its sigma says; ``experiments/flow_bias.py`` measures that flow).
 
     Args:
         depths, ground_truth, scale: as :func:`tracker_depth_metrics`.
@@ -154,10 +161,9 @@ def errors_by_depth(depths: dict[int, tuple[np.ndarray, np.ndarray]], ground_tru
     if not parts or not sum(len(gt) for _, gt, _, _ in parts):
         return []
     depth, gt, sigma = (np.concatenate(column) for column in list(zip(*parts))[:3])
-    edges = np.unique(np.quantile(gt, np.linspace(0, 1, bins + 1)))
-    which = np.clip(np.searchsorted(edges, gt, side="right") - 1, 0, max(len(edges) - 2, 0))
+    which = equal_count_bins(gt, bins)
     groups = []
-    for b in range(max(len(edges) - 1, 1)):
+    for b in range(which.max() + 1):
         inside = which == b
         if inside.any():
             groups.append({"gt_m": [float(gt[inside].min()), float(gt[inside].max())], "share": float(inside.mean()),

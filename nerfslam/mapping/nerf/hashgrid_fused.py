@@ -145,18 +145,19 @@ def load_kernel() -> ctypes.CDLL | None:
                 raise RuntimeError(f"no C compiler found (CC={os.environ.get('CC', 'cc')!r})")
             lib = ctypes.CDLL(str(_build_cached(compiler)))
             _declare(lib)
-            cap = os.environ.get(SIMD_ENV) or DEFAULT_SIMD_CAP
-            _check_cap(cap, SIMD_ENV)
-            lib.hashgrid_simd(SIMD_PATHS.index(_auto_path(lib) if cap == AUTO else cap))
+            lib.hashgrid_simd(_cap_index(lib, os.environ.get(SIMD_ENV) or DEFAULT_SIMD_CAP, SIMD_ENV))
         except (OSError, RuntimeError, AttributeError) as exc:
             error = str(exc)
         _state["lib"], _state["error"] = lib, error
         return lib
 
 
-def _check_cap(name: str, source: str) -> None:
+def _cap_index(lib: ctypes.CDLL, name: str, source: str) -> int:
+    """The kernel's index of cap ``name`` (:data:`AUTO` resolved by :func:`_auto_path`); ``source``
+    names where a bad one came from."""
     if name not in (*SIMD_PATHS, AUTO):
         raise ValueError(f"{source}: expected one of {', '.join((*SIMD_PATHS, AUTO))}, got {name!r}")
+    return SIMD_PATHS.index(_auto_path(lib) if name == AUTO else name)
 
 
 def _auto_path(lib: ctypes.CDLL) -> str:
@@ -207,10 +208,7 @@ def simd_path(cap: str | None = None) -> str:
     lib = load_kernel()
     if lib is None:
         return "scalar"
-    if cap is not None:
-        _check_cap(cap, "simd_path")
-        cap = _auto_path(lib) if cap == AUTO else cap
-    return SIMD_PATHS[lib.hashgrid_simd(-1 if cap is None else SIMD_PATHS.index(cap))]
+    return SIMD_PATHS[lib.hashgrid_simd(-1 if cap is None else _cap_index(lib, cap, "simd_path"))]
 
 
 def simd_paths() -> tuple[str, ...]:
