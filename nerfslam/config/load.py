@@ -12,6 +12,7 @@ validation errors can say where a bad key was written.
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,22 @@ Origins = dict[str, str]
 """Dotted key -> where its value was written."""
 
 COMMAND_LINE = "command line"
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, with YAML 1.2's floats: PyYAML follows YAML 1.1, where a number needs a
+    dot to be a float, so ``lr: 1e-4`` or ``tracker.ba.depth_prior=1e-4`` would be the string
+    ``'1e-4'`` (and fail validation)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float", re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"), list("-+0123456789.")
+)
+
+
+def load_yaml(text: str) -> Any:
+    """``text`` read as YAML (safe: plain data only), exponents without a dot read as floats."""
+    return yaml.load(text, Loader=_Loader)
 
 
 def read_tree(path: str | Path) -> tuple[dict[str, Any], Origins]:
@@ -39,7 +56,7 @@ def _read(path: Path, stack: tuple[Path, ...]) -> tuple[dict[str, Any], Origins]
         named_by = f" (named by inherit_from in {stack[-1]})" if stack else ""
         raise ConfigError(f"{path}: config file not found{named_by}")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = load_yaml(path.read_text()) or {}
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML: {err}") from None
     if not isinstance(data, dict):
@@ -108,7 +125,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     if not sep or not key or any(not part for part in key.split(".")):
         raise ConfigError(f"{COMMAND_LINE}: override {text!r} is not of the form dotted.key=value")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = load_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError as err:
         raise ConfigError(f"{COMMAND_LINE}: override {text!r}: value is not valid YAML: {err}") from None
     return key, value

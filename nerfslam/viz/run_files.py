@@ -13,8 +13,8 @@ import re
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from nerfslam.config.load import load_yaml
 from nerfslam.config.registry import build, lookup
 from nerfslam.config.validate import build_dataclass
 from nerfslam.data.sequence import Sequence
@@ -150,7 +150,7 @@ def read_run_config(run_dir: Path) -> dict:
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found; is {run_dir} a run folder?")
-    config = yaml.safe_load(path.read_text())
+    config = load_yaml(path.read_text())
     for group in ("dataset", "tracker"):
         if not isinstance(config, dict) or not isinstance(config.get(group), dict) or "name" not in config[group]:
             raise ValueError(f"{path}: no {group} with a name")

@@ -84,6 +84,16 @@ def test_interpolation_and_types(tmp_path):
     assert cfg.dataset.frames == 6 and type(cfg.mapper).__name__ == "ToyMapperConfig"
 
 
+def test_exponents_without_a_dot_are_floats_in_files_and_overrides(tmp_path):
+    # PyYAML alone reads 1e-3 as the string '1e-3' (YAML 1.1 wants a dot), which a float key rejects.
+    exp = write(tmp_path / "e.yaml", TOY + "trainer: {max_time_s: 2e1}\n")
+    cfg = load_experiment(exp, ["mapper.rate=5E-2"]).runs[0].config
+    assert cfg.trainer.max_time_s == 20.0 and cfg.mapper.rate == 0.05
+    assert parse_override("mapper.rate=-1.5e+2") == ("mapper.rate", -150.0)
+    assert parse_override("dataset.path=1e-3x") == ("dataset.path", "1e-3x")  # not a number: still a string
+    assert parse_override("log.tag=e5") == ("log.tag", "e5")
+
+
 def test_unknown_key_names_key_file_and_closest(tmp_path):
     exp = write(tmp_path / "e.yaml", TOY + "trainer: {max_step: 3}\n")
     with pytest.raises(ConfigError) as err:
