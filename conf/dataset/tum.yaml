@@ -17,4 +17,6 @@ cx: 0.0
 cy: 0.0
 image_width: 640        # size of the files, with explicit intrinsics
 image_height: 480
+distortion: null        # lens k1 k2 p1 p2 [k3 [k4 k5 k6]] (OpenCV) taken out of every frame; null: the camera
+                        # preset's (fr1, fr2: TUM's published ones; fr3, ros: none); []: none
 fps: 30.0

@@ -2,7 +2,8 @@
 
 Every dataset format parses its index (``traj.txt``, ``rgb.txt``, ``transforms.json``...) into
 :class:`FrameFiles` and hands it to :class:`Sequence`, which selects frames (start/stop/stride),
-resizes them (intrinsics scaled to match) and loads one frame at a time, so sequences of thousands
+undistorts them where the format's camera is distorted (:mod:`nerfslam.data.undistort`), resizes them
+(intrinsics scaled to match) and loads one frame at a time, so sequences of thousands
 of frames cost nothing until read.  What a tracker may see comes from :meth:`Sequence.observations`;
 poses, depth and the scene mesh from :attr:`Sequence.ground_truth`.
 """
@@ -20,6 +21,7 @@ from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import ComponentConfig
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import read_depth, read_rgb, resize_depth, resize_rgb
+from nerfslam.data.undistort import RADTAN_LENGTHS, Distortion, Undistortion
 from nerfslam.geometry.bounds import bounds_from_views
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame, valid_depth
@@ -69,10 +71,25 @@ class PinholeDatasetConfig(DatasetConfig):
     """Width of the files (with explicit intrinsics)."""
     image_height: int = 480
     """Height of the files (with explicit intrinsics)."""
+    distortion: list[float] | None = None
+    """Lens distortion of the files as OpenCV's ``k1 k2 p1 p2 [k3 [k4 k5 k6]]``, taken out of every
+    frame (:mod:`nerfslam.data.undistort`); None: the format's own (TUM: the published coefficients
+    of fr1 and fr2 with their presets, none for fr3, ``ros`` and explicit intrinsics); ``[]``: none,
+    the files are used as they are."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.explicit_intrinsics()  # all four or none, checked when the config is made
+        if self.distortion and len(self.distortion) not in RADTAN_LENGTHS:
+            raise ConfigError(f"dataset.distortion: give k1 k2 p1 p2 [k3 [k4 k5 k6]] ({' or '.join(map(str, RADTAN_LENGTHS))} "
+                              f"numbers), or [] for none; got {len(self.distortion)}")
+
+    def distortion_or(self, own: Distortion | None) -> Distortion | None:
+        """The distortion to take out: the config's where it gives one (``[]``: none), else ``own``,
+        the format's."""
+        if self.distortion is None:
+            return own
+        return Distortion("radtan", tuple(self.distortion)) if self.distortion else None
 
     def explicit_intrinsics(self) -> Intrinsics | None:
         """The intrinsics given in the config, or None when none are.
@@ -176,8 +193,9 @@ class Sequence:
     Attributes:
         name: the scene's name.
         source: the folder or file the sequence was read from.
-        intrinsics: of the frames as returned (after resizing).
-        native_intrinsics: of the files.
+        intrinsics: of the frames as returned (after undistortion and resizing).
+        native_intrinsics: of the files, or where they are distorted of the pinhole camera they are
+            undistorted onto (the files' size).
         fps: frame rate of the source sequence.
         native_indices: ``(N,)`` index in the source sequence of each selected frame.
         ground_truth: poses, depth and mesh; not for trackers.
@@ -194,7 +212,9 @@ class Sequence:
         fps: float,
         mesh_path: Path | None = None,
         novel_views: Sequence | None = None,
+        distortion: Distortion | None = None,
     ) -> None:
+        """``intrinsics`` are those of the files; ``distortion`` their lens's, if any."""
         if not files.rgb:
             raise DataError(f"{source}: no frames")
         stop = None if config.stop == -1 else config.stop
@@ -208,8 +228,10 @@ class Sequence:
         self.source = source
         self.fps = fps
         self._files = files
-        self.native_intrinsics = intrinsics
-        self.intrinsics = intrinsics.scaled(*_target_size(intrinsics, config.width, config.height))
+        self._undistortion = None if distortion is None or distortion.is_identity else Undistortion(intrinsics, distortion)
+        self.native_intrinsics = intrinsics if self._undistortion is None else self._undistortion.intrinsics
+        native = self.native_intrinsics
+        self.intrinsics = native.scaled(*_target_size(native, config.width, config.height))
         if novel_views is not None and novel_views.intrinsics != self.intrinsics:
             raise DataError(f"{novel_views.source}: novel views are {novel_views.intrinsics}, the sequence "
                             f"{self.intrinsics}")
@@ -255,6 +277,8 @@ class Sequence:
         k = int(self.native_indices[i])
         rgb = read_rgb(self._files.rgb[k], k)
         self._check_size(rgb, self._files.rgb[k], k)
+        if self._undistortion is not None:
+            rgb = self._undistortion.rgb(rgb)
         depth = None
         if with_ground_truth:
             depth = self._native_depth(k, like=rgb)
@@ -280,7 +304,7 @@ class Sequence:
                 f"{self._files.rgb[k]} is {like.shape[1]}x{like.shape[0]}"
             )
         self._check_size(depth, path, k)
-        return depth
+        return depth if self._undistortion is None else self._undistortion.depth(depth)
 
     def _depth(self, i: int) -> np.ndarray | None:
         depth = self._native_depth(int(self.native_indices[self._index(i)]))

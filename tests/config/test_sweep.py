@@ -86,7 +86,8 @@ def test_a_key_added_later_is_hashed_only_away_from_its_old_behaviour(key, old, 
     have moved on since)."""
     from nerfslam.config.sweep import _HASHED_UNLESS, config_hash
 
-    old_values = [f"{k}={json.dumps(v)}" for k, v in _HASHED_UNLESS.items()]
+    old_values = [f"{k}={json.dumps(v)}" for k, v in _HASHED_UNLESS.items()
+                  if not k.startswith("dataset.")]  # (the synthetic dataset has no distortion key)
     experiment = load_experiment(REPO / "conf" / "online.yaml", [*old_values, "tracker.flow.finest_scale=-1"])
     base = next(r for r in experiment.runs if r.run_id == "offline__scene-diorama").config
     assert getattr(base.tracker, key) == old

@@ -208,8 +208,11 @@ def test_tum_camera_must_be_known(tum_copy, tmp_path):
     with pytest.raises(ConfigError, match="cannot tell the TUM camera from the folder name 'tum'"):
         build("dataset", TUMConfig(name="tum", path=str(tum_copy)))
     named = shutil.copytree(tum_copy, tmp_path / "rgbd_dataset_freiburg2_desk")
-    sequence = build("dataset", TUMConfig(name="tum", path=str(named)))
+    sequence = build("dataset", TUMConfig(name="tum", path=str(named), distortion=[]))
     assert sequence.native_intrinsics.fx == 520.9 and sequence.name == "freiburg2_desk"
+    # fr2 is distorted: by default its frames come undistorted, onto a pinhole camera of their size.
+    undistorted = build("dataset", TUMConfig(name="tum", path=str(named))).native_intrinsics
+    assert undistorted.fx != 520.9 and abs(undistorted.fx / 520.9 - 1) < 0.1 and undistorted.width == 640
 
 
 def test_replica_root_and_scene_name_the_scene_folder(tiny_scene):

@@ -91,7 +91,7 @@ class ReplicaDataset(Sequence):
             novel = ReplicaDataset(dataclasses.replace(config, path=str(root / NOVEL_FOLDER), root="", scene="",
                                                        start=0, stop=-1, stride=1))
         super().__init__(config, name=root.name, source=root, files=files, intrinsics=intrinsics,
-                         fps=config.fps, mesh_path=mesh, novel_views=novel)
+                         fps=config.fps, mesh_path=mesh, novel_views=novel, distortion=config.distortion_or(None))
 
 
 def replica_camera(config: ReplicaConfig, root: Path) -> tuple[Intrinsics, float]:

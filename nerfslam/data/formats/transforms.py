@@ -4,8 +4,11 @@ The file holds the camera (``fl_x``, ``fl_y``, ``cx``, ``cy``, ``w``, ``h``, or 
 ``camera_angle_y``) and ``frames``, each with a ``file_path`` (relative to the file; ``.png`` added
 when it has no suffix, as in the NeRF synthetic scenes), a ``transform_matrix`` (camera-to-world in
 OpenGL axes: x right, y up, z backward; converted here to OpenCV axes) and an optional
-``depth_path`` (16-bit PNG of metres / ``integer_depth_scale``, or a ``.npy`` of metres).
-instant-ngp's ``scale`` and ``offset`` only fit its unit cube and are ignored.
+``depth_path`` (nerfstudio: ``depth_file_path``; 16-bit PNG of metres / ``integer_depth_scale``, or a
+``.npy`` of metres).  A distorted camera (nerfstudio's and COLMAP's ``camera_model`` ``OPENCV`` or
+``FULL_OPENCV`` with ``k1``-``k6``, ``p1``, ``p2``, or ``OPENCV_FISHEYE`` with ``k1``-``k4``) is
+undistorted as the frames are read (:mod:`nerfslam.data.undistort`).  instant-ngp's ``scale`` and
+``offset`` only fit its unit cube and are ignored.
 """
 
 from __future__ import annotations
@@ -24,12 +27,18 @@ from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import DatasetConfig, FrameFiles, Sequence
+from nerfslam.data.undistort import Distortion
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame
 
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 """Right-multiplying a camera-to-world pose flips its camera y and z axes (an involution)."""
-_CAMERA_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y")
+_DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+"""In OpenCV's order of the radial-tangential coefficients."""
+_CAMERA_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "camera_model",
+                *_DISTORTION_KEYS)
+_RADTAN_MODELS = ("OPENCV", "FULL_OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
+"""camera_model values read as the radial-tangential model (the pinhole ones have no coefficients)."""
 
 
 @dataclasses.dataclass
@@ -73,7 +82,8 @@ class TransformsDataset(Sequence):
                     raise DataError(f"{path}: frame {n}: its own {key} differs from the camera's; one camera "
                                     f"for all frames is supported")
             rgb.append(_image_path(path.parent, entry["file_path"]))
-            depth.append(path.parent / entry["depth_path"] if "depth_path" in entry else None)
+            depth_key = next((key for key in ("depth_path", "depth_file_path") if key in entry), None)
+            depth.append(None if depth_key is None else path.parent / entry[depth_key])
             try:
                 pose = np.array(entry["transform_matrix"], dtype=np.float64)
             except (TypeError, ValueError) as err:
@@ -92,7 +102,8 @@ class TransformsDataset(Sequence):
         files = FrameFiles(rgb, depth if any(d is not None for d in depth) else None,
                            np.arange(len(rgb)) / config.fps, np.stack(poses), 1.0 / metres_per_unit)
         name = path.parent.name if path.name == "transforms.json" else path.stem
-        super().__init__(config, name=name, source=path, files=files, intrinsics=intrinsics, fps=config.fps)
+        super().__init__(config, name=name, source=path, files=files, intrinsics=intrinsics, fps=config.fps,
+                         distortion=_distortion(camera, path))
 
 
 def _image_path(folder: Path, file_path: str) -> Path:
@@ -126,6 +137,23 @@ def _intrinsics(meta: dict, path: Path, first_image: Path) -> Intrinsics:
         return Intrinsics(fx, fy, cx, cy, width, height)
     except (TypeError, ValueError) as err:
         raise DataError(f"{path}: bad camera parameters ({err})") from err
+
+
+def _distortion(meta: dict, path: Path) -> Distortion | None:
+    """The lens model of the camera keys (see the module docstring); None when it has no coefficients."""
+    model = str(meta.get("camera_model", "OPENCV")).upper()
+    try:
+        if model == "OPENCV_FISHEYE":
+            return Distortion("fisheye", tuple(float(meta.get(key, 0.0)) for key in ("k1", "k2", "k3", "k4")))
+        if model not in _RADTAN_MODELS:
+            raise DataError(f"{path}: camera_model {meta['camera_model']!r} is not supported; undistort the images "
+                            f"to a pinhole camera first, or use one of {', '.join(_RADTAN_MODELS)}, OPENCV_FISHEYE")
+        coefficients = [float(meta.get(key, 0.0)) for key in _DISTORTION_KEYS]
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{path}: bad distortion coefficients ({err})") from err
+    if not any(coefficients):
+        return None
+    return Distortion("radtan", tuple(coefficients if any(coefficients[5:]) else coefficients[:5]))
 
 
 def write_transforms(folder: Path, frames: Iterable[Frame], intrinsics: Intrinsics, *,

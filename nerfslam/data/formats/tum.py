@@ -5,8 +5,9 @@ A sequence folder holds ``rgb.txt`` and ``depth.txt`` (``timestamp path`` lines)
 PNGs hold metres x 5000, 0 = invalid.  RGB and depth are paired by ``associations.txt``
 (``rgb_ts rgb_path depth_ts depth_path``, as TUM's associate.py writes it) when present, else by
 nearest timestamp within ``associate_tolerance``.  Poses are interpolated (slerp) between the
-ground-truth samples around each RGB timestamp.  Lens distortion is ignored (fr1 and fr2 are
-distorted, fr3 images are undistorted).
+ground-truth samples around each RGB timestamp.  The fr1 and fr2 images are distorted: with their
+presets, the published coefficients are taken out of every frame (depth too, which is registered to
+the colour camera), as DROID-SLAM's TUM runs do; fr3's images are undistorted already.
 
 Trajectory files written by :func:`write_tum_trajectory` are what evo's ``file_interface`` reads.
 """
@@ -30,6 +31,7 @@ from nerfslam.data.checks import check_increasing, check_rigid
 from nerfslam.data.errors import DataError
 from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
+from nerfslam.data.undistort import Distortion
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame
 
@@ -42,6 +44,11 @@ TUM_CAMERAS = {
     "ros": (525.0, 525.0, 319.5, 239.5),
 }
 """fx, fy, cx, cy of the TUM cameras (640x480), and the ROS default calibration."""
+TUM_DISTORTION = {
+    "fr1": (0.2624, -0.9531, -0.0054, 0.0026, 1.1633),
+    "fr2": (0.2312, -0.7849, -0.0033, -0.0001, 0.9172),
+}
+"""OpenCV's k1, k2, p1, p2, k3 of the fr1 and fr2 colour cameras, as TUM publishes them."""
 TUM_DEPTH_SCALE = 5000.0
 """Depth PNG units per metre."""
 QUATERNION_TOLERANCE = 1e-3
@@ -74,7 +81,7 @@ class TUMDataset(Sequence):
         root = Path(config.path).expanduser()
         if not config.path or not root.is_dir():
             raise DataError(f"{root}: dataset folder not found (dataset.path)")
-        intrinsics = tum_intrinsics(config, root)
+        intrinsics, distortion = tum_camera(config, root)
         rgb_ts, rgb, depth = _associate(root, config.associate_tolerance)
         gt_ts, gt_poses = read_tum_trajectory(root / "groundtruth.txt")
         poses = interpolate_poses(gt_ts, gt_poses, rgb_ts, config.pose_tolerance)
@@ -92,14 +99,16 @@ class TUMDataset(Sequence):
             rgb, depth, rgb_ts, poses = [rgb[k] for k in keep], [depth[k] for k in keep], rgb_ts[keep], poses[keep]
         files = FrameFiles(rgb, depth, rgb_ts, poses, TUM_DEPTH_SCALE)
         name = root.name.removeprefix("rgbd_dataset_")
-        super().__init__(config, name=name, source=root, files=files, intrinsics=intrinsics, fps=config.fps)
+        super().__init__(config, name=name, source=root, files=files, intrinsics=intrinsics, fps=config.fps,
+                         distortion=distortion)
 
 
-def tum_intrinsics(config: TUMConfig, root: Path) -> Intrinsics:
-    """Explicit intrinsics when given, else the preset (``auto``: from the folder name)."""
+def tum_camera(config: TUMConfig, root: Path) -> tuple[Intrinsics, Distortion | None]:
+    """The files' intrinsics and lens distortion: the explicit intrinsics when given (distortion only
+    from ``dataset.distortion``), else the preset's (``auto``: from the folder name)."""
     explicit = config.explicit_intrinsics()
     if explicit is not None:
-        return explicit
+        return explicit, config.distortion_or(None)
     camera = config.camera
     if camera == "auto":
         match = re.search(r"(?:freiburg|fr)([123])", root.name.lower())
@@ -109,7 +118,8 @@ def tum_intrinsics(config: TUMConfig, root: Path) -> Intrinsics:
                 f"dataset.camera to fr1, fr2, fr3 or ros, or give dataset.fx, fy, cx, cy"
             )
         camera = f"fr{match.group(1)}"
-    return Intrinsics(*TUM_CAMERAS[camera], 640, 480)
+    own = Distortion("radtan", TUM_DISTORTION[camera]) if camera in TUM_DISTORTION else None
+    return Intrinsics(*TUM_CAMERAS[camera], 640, 480), config.distortion_or(own)
 
 
 def _read_list(path: Path, columns: int) -> tuple[np.ndarray, list[list[str]]]:
