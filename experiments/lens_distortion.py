@@ -6,7 +6,7 @@ coefficients TUM publishes): each pixel of the new camera shows what the old one
 default and taken as pinhole (``dataset.distortion=[]``), beside the original folder.  Prints one JSON
 object: each run's keyframes, ATE and depth error.
 
-    python experiments/lens_distortion.py ../shared/data/tum_fr3_teddy --out /tmp/lens
+    python experiments/lens_distortion.py ../shared/data/tum_fr3_teddy --out /tmp/lens threads=1
 
 The copy is named ``rgbd_dataset_freiburg1_<name>`` (or ``freiburg2``) so that the TUM reader takes
 the lens's preset from its name, as it would for a real fr1 sequence.
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lens", choices=sorted(TUM_DISTORTION), default="fr1", help="the lens to re-image through")
     parser.add_argument("--config", default=str(REPO / "conf" / "slam.yaml"))
     parser.add_argument("overrides", nargs="*", help="dotted overrides for every tracking, e.g. threads=1")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # (overrides may follow --out)
     source = Path(args.source).resolve()
     pinhole, own = tum_camera(TUMConfig(name="tum", path=str(source)), source)
     if own is not None:
