@@ -114,5 +114,6 @@ def test_transforms_json_distortion_keys(tiny_scene, tmp_path):
     np.testing.assert_array_equal(opencv[2].rgb, expected.rgb(plain[2].rgb))
     fisheye = read(camera_model="OPENCV_FISHEYE", k1=0.01)
     assert fisheye.native_intrinsics == Undistortion(source.intrinsics, Distortion("fisheye", (0.01, 0, 0, 0))).intrinsics
+    assert read(is_fisheye=True, k1=0.01).native_intrinsics == fisheye.native_intrinsics  # instant-ngp's flag
     with pytest.raises(DataError, match=r"transforms.json: camera_model 'EQUIRECTANGULAR' is not supported"):
         read(camera_model="EQUIRECTANGULAR")

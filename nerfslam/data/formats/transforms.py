@@ -6,8 +6,8 @@ when it has no suffix, as in the NeRF synthetic scenes), a ``transform_matrix`` 
 OpenGL axes: x right, y up, z backward; converted here to OpenCV axes) and an optional
 ``depth_path`` (nerfstudio: ``depth_file_path``; 16-bit PNG of metres / ``integer_depth_scale``, or a
 ``.npy`` of metres).  A distorted camera (nerfstudio's and COLMAP's ``camera_model`` ``OPENCV`` or
-``FULL_OPENCV`` with ``k1``-``k6``, ``p1``, ``p2``, or ``OPENCV_FISHEYE`` with ``k1``-``k4``) is
-undistorted as the frames are read (:mod:`nerfslam.data.undistort`).  instant-ngp's ``scale`` and
+``FULL_OPENCV`` with ``k1``-``k6``, ``p1``, ``p2``, or ``OPENCV_FISHEYE`` with ``k1``-``k4``, which
+instant-ngp's colmap2nerf marks ``is_fisheye`` instead) is undistorted as the frames are read (:mod:`nerfslam.data.undistort`).  instant-ngp's ``scale`` and
 ``offset`` only fit its unit cube and are ignored.
 """
 
@@ -36,7 +36,7 @@ OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 _DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
 """In OpenCV's order of the radial-tangential coefficients."""
 _CAMERA_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "camera_model",
-                *_DISTORTION_KEYS)
+                "is_fisheye", *_DISTORTION_KEYS)
 _RADTAN_MODELS = ("OPENCV", "FULL_OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
 """camera_model values read as the radial-tangential model (the pinhole ones have no coefficients)."""
 
@@ -141,7 +141,7 @@ def _intrinsics(meta: dict, path: Path, first_image: Path) -> Intrinsics:
 
 def _distortion(meta: dict, path: Path) -> Distortion | None:
     """The lens model of the camera keys (see the module docstring); None when it has no coefficients."""
-    model = str(meta.get("camera_model", "OPENCV")).upper()
+    model = str(meta.get("camera_model", "OPENCV_FISHEYE" if meta.get("is_fisheye") else "OPENCV")).upper()
     try:
         if model == "OPENCV_FISHEYE":
             return Distortion("fisheye", tuple(float(meta.get(key, 0.0)) for key in ("k1", "k2", "k3", "k4")))
