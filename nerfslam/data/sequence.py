@@ -11,6 +11,7 @@ poses, depth and the scene mesh from :attr:`Sequence.ground_truth`.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -25,6 +26,8 @@ from nerfslam.data.undistort import RADTAN_LENGTHS, Distortion, Undistortion
 from nerfslam.geometry.bounds import bounds_from_views
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame, valid_depth
+
+log = logging.getLogger(__name__)
 
 BOUNDS_FRAMES = 8
 """Frames back-projected to estimate the scene bounds when there is no mesh."""
@@ -230,6 +233,9 @@ class Sequence:
         self._files = files
         self._undistortion = None if distortion is None or distortion.is_identity else Undistortion(intrinsics, distortion)
         self.native_intrinsics = intrinsics if self._undistortion is None else self._undistortion.intrinsics
+        if self._undistortion is not None:
+            log.info("%s: frames undistorted (%s %s) from %s onto %s", source, distortion.model,
+                     list(distortion.coefficients), intrinsics, self.native_intrinsics)
         native = self.native_intrinsics
         self.intrinsics = native.scaled(*_target_size(native, config.width, config.height))
         if novel_views is not None and novel_views.intrinsics != self.intrinsics:
