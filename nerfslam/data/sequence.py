@@ -84,8 +84,9 @@ class PinholeDatasetConfig(DatasetConfig):
         super().__post_init__()
         self.explicit_intrinsics()  # all four or none, checked when the config is made
         if self.distortion and len(self.distortion) not in RADTAN_LENGTHS:
-            raise ConfigError(f"dataset.distortion: give k1 k2 p1 p2 [k3 [k4 k5 k6]] ({' or '.join(map(str, RADTAN_LENGTHS))} "
-                              f"numbers), or [] for none; got {len(self.distortion)}")
+            counts = " or ".join(map(str, RADTAN_LENGTHS))
+            raise ConfigError(f"dataset.distortion: give k1 k2 p1 p2 [k3 [k4 k5 k6]] ({counts} numbers), or [] for "
+                              f"none; got {len(self.distortion)}")
 
     def distortion_or(self, own: Distortion | None) -> Distortion | None:
         """The distortion to take out: the config's where it gives one (``[]``: none), else ``own``,
@@ -231,7 +232,8 @@ class Sequence:
         self.source = source
         self.fps = fps
         self._files = files
-        self._undistortion = None if distortion is None or distortion.is_identity else Undistortion(intrinsics, distortion)
+        undistorted = distortion is not None and not distortion.is_identity
+        self._undistortion = Undistortion(intrinsics, distortion) if undistorted else None
         self.native_intrinsics = intrinsics if self._undistortion is None else self._undistortion.intrinsics
         if self._undistortion is not None:
             log.info("%s: frames undistorted (%s %s) from %s onto %s", source, distortion.model,

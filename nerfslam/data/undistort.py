@@ -1,14 +1,15 @@
 """Lens distortion taken out of a sequence's images, so that everything downstream is pinhole.
 
-The tracker, the mapper and the evaluation all project with :class:`~nerfslam.geometry.camera.Intrinsics`
-alone.  A format whose camera is distorted (TUM's fr1 and fr2, a transforms.json written from COLMAP
-with ``camera_model: OPENCV``) hands :class:`~nerfslam.data.sequence.Sequence` a :class:`Distortion`,
-and every frame is resampled once, as it is read, onto an ideal pinhole camera of the same size:
-OpenCV's ``getOptimalNewCameraMatrix`` with ``alpha = 0`` (or its fisheye counterpart with
-``balance = 0``) chooses one whose pixels see the source image, zoomed in where needed until every one
-does, so no black border enters the flow or the map.  Colour is interpolated bilinearly; depth takes the nearest source pixel (a z-depth
-belongs to its ray, which undistortion moves but does not change, and blending would invent depths
-across edges).
+The tracker, the mapper and the evaluation all project with
+:class:`~nerfslam.geometry.camera.Intrinsics` alone. A format whose camera is distorted (TUM's fr1
+and fr2, a transforms.json written from COLMAP with ``camera_model: OPENCV``) hands
+:class:`~nerfslam.data.sequence.Sequence` a :class:`Distortion`, and every frame is resampled once,
+as it is read, onto an ideal pinhole camera of the same size: OpenCV's ``getOptimalNewCameraMatrix``
+with ``alpha = 0`` (or its fisheye counterpart with ``balance = 0``) chooses one whose pixels see
+the source image, zoomed in where needed until every one does, so no black border enters the flow or
+the map. Colour is interpolated bilinearly; depth takes the nearest source pixel (a z-depth belongs
+to its ray, which undistortion moves but does not change, and blending would invent depths across
+edges).
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ OpenGL axes: x right, y up, z backward; converted here to OpenCV axes) and an op
 ``depth_path`` (nerfstudio: ``depth_file_path``; 16-bit PNG of metres / ``integer_depth_scale``, or a
 ``.npy`` of metres).  A distorted camera (nerfstudio's and COLMAP's ``camera_model`` ``OPENCV`` or
 ``FULL_OPENCV`` with ``k1``-``k6``, ``p1``, ``p2``, or ``OPENCV_FISHEYE`` with ``k1``-``k4``, which
-instant-ngp's colmap2nerf marks ``is_fisheye`` instead) is undistorted as the frames are read (:mod:`nerfslam.data.undistort`).  instant-ngp's ``scale`` and
-``offset`` only fit its unit cube and are ignored.
+instant-ngp's colmap2nerf marks ``is_fisheye`` instead) is undistorted as the frames are read
+(:mod:`nerfslam.data.undistort`).  instant-ngp's ``scale`` and ``offset`` only fit its unit cube and
+are ignored.
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ PNGs hold metres x 5000, 0 = invalid.  RGB and depth are paired by ``association
 nearest timestamp within ``associate_tolerance``.  Poses are interpolated (slerp) between the
 ground-truth samples around each RGB timestamp.  The fr1 and fr2 images are distorted: with their
 presets, the published coefficients are taken out of every frame (depth too, which is registered to
-the colour camera), as DROID-SLAM's TUM runs do; fr3's images are undistorted already.
+the colour camera), as monocular SLAM systems given TUM's calibration do; fr3's images are
+undistorted already.
 
 Trajectory files written by :func:`write_tum_trajectory` are what evo's ``file_interface`` reads.
 """
