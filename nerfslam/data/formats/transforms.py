@@ -140,8 +140,9 @@ def _intrinsics(meta: dict, path: Path, first_image: Path) -> Intrinsics:
         raise DataError(f"{path}: bad camera parameters ({err})") from err
 
 
-def _distortion(meta: dict, path: Path) -> Distortion | None:
-    """The lens model of the camera keys (see the module docstring); None when it has no coefficients."""
+def _distortion(meta: dict, path: Path) -> Distortion:
+    """The lens model of the camera keys (see the module docstring); missing coefficients are zero
+    (a radial-tangential model without any is nothing to undo, which :class:`Sequence` skips)."""
     model = str(meta.get("camera_model", "OPENCV_FISHEYE" if meta.get("is_fisheye") else "OPENCV")).upper()
     try:
         if model == "OPENCV_FISHEYE":
@@ -152,8 +153,6 @@ def _distortion(meta: dict, path: Path) -> Distortion | None:
         coefficients = [float(meta.get(key, 0.0)) for key in _DISTORTION_KEYS]
     except (TypeError, ValueError) as err:
         raise DataError(f"{path}: bad distortion coefficients ({err})") from err
-    if not any(coefficients):
-        return None
     return Distortion("radtan", tuple(coefficients if any(coefficients[5:]) else coefficients[:5]))
 
 
