@@ -21,11 +21,13 @@ import statistics
 import time
 from typing import Callable
 
+import cv2
 import torch
 
 from nerfslam.config.schema import PROTOCOLS
 from nerfslam.engine.launchers import die_with_parent
 from nerfslam.engine.results import peak_rss_mb
+from nerfslam.engine.run import set_threads
 from nerfslam.mapping.nerf import hashgrid_fused
 from nerfslam.mapping.nerf.hashgrid import HashGrid
 
@@ -328,8 +330,9 @@ def bench_tracking(args: argparse.Namespace) -> dict:
     return {"scene": sequence.name, "resolution": [sequence.intrinsics.width, sequence.intrinsics.height],
             "frames": frames, "keyframes": len(frame_ids), "packets": packets, "seconds": round(seconds, 2),
             "frames_per_s": round(fps, 2), "ate_rmse_cm": round(ate * 100, 2),
-            "threads": torch.get_num_threads(),
-            "target": {"frames_per_s_min": TRACKING_FPS_MIN, "threads": 1, "met": fps >= TRACKING_FPS_MIN}}
+            "threads": {"torch": torch.get_num_threads(), "opencv": cv2.getNumThreads()},
+            "target": {"frames_per_s_min": TRACKING_FPS_MIN, "threads": 1,
+                       "met": fps >= TRACKING_FPS_MIN and torch.get_num_threads() == cv2.getNumThreads() == 1}}
 
 
 def bench_evaluation(args: argparse.Namespace) -> dict:
@@ -381,7 +384,8 @@ SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="sections to run (default: all)")
-    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="threads of torch's and OpenCV's pools (the tracker's flow runs on OpenCV's)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (median)")
     parser.add_argument("--warmup", type=int, default=1, help="untimed runs first")
     parser.add_argument("--seed", type=int, default=0)
@@ -397,7 +401,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     report: dict = {"conditions": {
         "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
         "cpu_count": os.cpu_count(), "threads": args.threads, "repeats": args.repeats, "warmup": args.warmup,
