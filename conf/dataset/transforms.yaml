@@ -9,3 +9,4 @@ stride: 1
 width: 0
 height: 0
 depth_scale: 0.0        # metres per depth PNG unit without integer_depth_scale (0 = millimetres)
+frame_order: auto       # file (as listed), name (by file_path), auto (whichever makes the shorter camera path)

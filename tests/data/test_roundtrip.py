@@ -109,3 +109,62 @@ def test_trajectory_writer_rejects_unknown_poses(tmp_path):
     with pytest.raises(DataError, match="pose 1: pose is not a finite 4x4 matrix"):
         write_tum_trajectory(tmp_path / "t.txt", np.array([0.0, 1.0]), poses)
     assert not (tmp_path / "t.txt").exists()
+
+
+def _reorder(folder, order, names=None):
+    """Rewrite ``folder``'s transforms.json with its frames listed in ``order``, each renamed to
+    ``names[k]`` (its image file renamed too) when names are given."""
+    import json
+
+    meta = json.loads((folder / "transforms.json").read_text())
+    frames = [meta["frames"][i] for i in order]
+    for frame, name in zip(frames, names or []):
+        new = f"images/{name}.png"
+        (folder / frame["file_path"]).rename(folder / new)
+        frame["file_path"] = new
+        del frame["depth_path"]
+    meta["frames"] = frames
+    (folder / "transforms.json").write_text(json.dumps(meta))
+
+
+def test_transforms_listed_out_of_capture_order_are_taken_by_name(tiny_scene, tmp_path, caplog):
+    """A transforms.json listing its frames in another order than their names' (COLMAP's registration
+    order) is read in name order, where the camera path is short; frame_order: file keeps the list."""
+    source = replica(tiny_scene)
+    write_transforms(tmp_path / "nerf", source, source.intrinsics)
+    shuffled = np.random.default_rng(0).permutation(len(source)).tolist()
+    _reorder(tmp_path / "nerf", shuffled)
+    with caplog.at_level("INFO", logger="nerfslam.data.formats.transforms"):
+        back = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf")))
+    assert_same_frames(source, back, depth_atol=1e-6, pose_atol=1e-12)
+    assert "file-name order, not as listed" in caplog.text
+    listed = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf"), frame_order="file"))
+    np.testing.assert_allclose(listed.ground_truth.poses, source.ground_truth.poses[shuffled], atol=1e-12)
+
+
+def test_transforms_whose_names_are_not_in_capture_order_keep_the_listed_order(tiny_scene, tmp_path):
+    """Frames listed in capture order under names that sort otherwise (e.g. hashes) stay as listed,
+    and frame_order: name sorts them anyway."""
+    source = replica(tiny_scene)
+    write_transforms(tmp_path / "nerf", source, source.intrinsics)
+    names = [f"view_{k:03d}" for k in np.random.default_rng(1).permutation(len(source))]
+    _reorder(tmp_path / "nerf", list(range(len(source))), names)
+    back = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf")))
+    np.testing.assert_allclose(back.ground_truth.poses, source.ground_truth.poses, atol=1e-12)
+    by_name = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf"), frame_order="name"))
+    np.testing.assert_allclose(by_name.ground_truth.poses, source.ground_truth.poses[np.argsort(names)], atol=1e-12)
+
+
+def test_transforms_frame_order_must_be_known():
+    from nerfslam.config.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="dataset.frame_order"):
+        TransformsConfig(name="transforms", frame_order="time")
+
+
+def test_name_order_compares_frame_numbers_by_value(tmp_path):
+    from nerfslam.data.formats.transforms import capture_order
+
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    poses[:, 0, 3] = [10.0, 1.0, 2.0]  # frame 10, frame 1, frame 2 on a line
+    assert capture_order(["f10.png", "f1.png", "f2.png"], poses, "auto", tmp_path) == [1, 2, 0]

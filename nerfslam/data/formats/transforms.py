@@ -10,19 +10,27 @@ OpenGL axes: x right, y up, z backward; converted here to OpenCV axes) and an op
 instant-ngp's colmap2nerf marks ``is_fisheye`` instead) is undistorted as the frames are read
 (:mod:`nerfslam.data.undistort`).  instant-ngp's ``scale`` and ``offset`` only fit its unit cube and
 are ignored.
+
+A tracker needs the frames in capture order, and a transforms.json need not list them so: COLMAP
+exports them in registration order, which a sorting step after it (colmap2nerf's, nerfstudio's
+data parsers') puts back by name.  ``dataset.frame_order`` says which order the sequence takes (see
+:func:`capture_order`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
+import re
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+from nerfslam.config.errors import ConfigError
 from nerfslam.config.registry import register
 from nerfslam.data.checks import check_rigid
 from nerfslam.data.errors import DataError
@@ -40,6 +48,10 @@ _CAMERA_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_
                 "is_fisheye", *_DISTORTION_KEYS)
 _RADTAN_MODELS = ("OPENCV", "FULL_OPENCV", "PINHOLE", "SIMPLE_PINHOLE")
 """camera_model values read as the radial-tangential model (the pinhole ones have no coefficients)."""
+FRAME_ORDERS = ("auto", "file", "name")
+"""Values of ``dataset.frame_order`` (see :func:`capture_order`)."""
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -50,11 +62,20 @@ class TransformsConfig(DatasetConfig):
     """Frame rate the frames stand for (the format has no timestamps): timestamp = index / fps."""
     depth_scale: float = 0.0
     """Metres per depth PNG unit when the file has no ``integer_depth_scale`` (0 = millimetres)."""
+    frame_order: str = "auto"
+    """``file`` (as listed), ``name`` (by ``file_path``, numbers by value: ``frame_2`` before
+    ``frame_10``) or ``auto``: the one of the two whose camera centres make the shorter path (see
+    :func:`capture_order`)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.frame_order not in FRAME_ORDERS:
+            raise ConfigError(f"dataset.frame_order: must be one of {', '.join(FRAME_ORDERS)}, got {self.frame_order!r}")
 
 
 @register("dataset", "transforms", TransformsConfig)
 class TransformsDataset(Sequence):
-    """A transforms.json as a :class:`Sequence`, frames in file order."""
+    """A transforms.json as a :class:`Sequence`, frames in ``frame_order``."""
 
     def __init__(self, config: TransformsConfig, **_: object) -> None:
         path = Path(config.path).expanduser()
@@ -93,6 +114,8 @@ class TransformsDataset(Sequence):
                 pose = np.vstack([pose, [0.0, 0.0, 0.0, 1.0]])
             check_rigid(pose, path, f"frame {n}")
             poses.append(pose @ OPENGL_TO_OPENCV)
+        order = capture_order([entry["file_path"] for entry in frames], np.stack(poses), config.frame_order, path)
+        rgb, depth, poses = [rgb[i] for i in order], [depth[i] for i in order], [poses[i] for i in order]
         intrinsics = _intrinsics(camera, path, rgb[0])
         if "integer_depth_scale" in meta:
             metres_per_unit = float(meta["integer_depth_scale"])
@@ -105,6 +128,39 @@ class TransformsDataset(Sequence):
         name = path.parent.name if path.name == "transforms.json" else path.stem
         super().__init__(config, name=name, source=path, files=files, intrinsics=intrinsics, fps=config.fps,
                          distortion=_distortion(camera, path))
+
+
+def _natural_key(name: str) -> list:
+    """Sort key of ``name`` that compares its digit runs by value (``frame_2`` before ``frame_10``)."""
+    return [(0, int(part), part) if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", name)]
+
+
+def path_length(poses: np.ndarray) -> float:
+    """Length of the path through the camera centres of ``poses (N, 4, 4)`` in the given order (m)."""
+    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+
+
+def capture_order(names: list[str], poses: np.ndarray, mode: str, path: Path) -> list[int]:
+    """The order ``(N,)`` in which to take the frames ``names`` (their ``file_path``) with camera-to-world
+    ``poses (N, 4, 4)``: ``file`` as listed, ``name`` sorted by name (digit runs by value), ``auto``
+    the shorter of the two paths through the camera centres (:func:`path_length`).  A video's
+    neighbouring frames are close; an order that is not the capture order jumps back and forth, and
+    its path is many times longer (the tracker would lose track at every jump).  ``path`` names the
+    file in the log line that reports a reordering."""
+    listed = list(range(len(names)))
+    by_name = sorted(listed, key=lambda i: _natural_key(names[i]))
+    if mode == "file" or by_name == listed:
+        return listed
+    if mode == "name":
+        return by_name
+    listed_m, by_name_m = path_length(poses), path_length(poses[by_name])
+    if by_name_m < listed_m:
+        log.info("%s: frames taken in file-name order, not as listed: their camera path is %.2f m against "
+                 "%.2f m (dataset.frame_order: file keeps the listed order)", path, by_name_m, listed_m)
+        return by_name
+    log.info("%s: frames taken as listed, not in file-name order: their camera path is %.2f m against %.2f m "
+             "(dataset.frame_order: name sorts them)", path, listed_m, by_name_m)
+    return listed
 
 
 def _image_path(folder: Path, file_path: str) -> Path:
