@@ -48,7 +48,9 @@ class FlowConfig:
     diorama 8.2-8.7 frames/s against 10.0-12.0 on one core, TUM 12.7 against 20.1 (a full-resolution
     DIS call takes 4x the half-resolution one).  -1 is what the runs before it computed."""
     max_width: int = 320
-    """Images wider than this are downscaled before the flow is computed."""
+    """Images wider than this are downscaled before the flow is computed (:func:`flow_size`); the
+    dense BA tracker's grid is at most half that size (``ba_downsample``), so that its cost and its
+    keyframe spacing stop growing with the camera's resolution."""
     fb_sigma_px: float = 0.5
     """Forward-backward error (flow-resolution pixels) at which the confidence falls to exp(-1/2)."""
     texture_tau: float = 0.12
@@ -144,6 +146,14 @@ def texture_confidence(gray: np.ndarray, tau: float) -> np.ndarray:
     return energy / (energy + tau * tau)
 
 
+def flow_size(width: int, height: int, max_width: int) -> tuple[int, int]:
+    """``(width, height)`` of the images the flow is computed on, for ``width x height`` frames:
+    the frames' own size, or at most ``max_width`` wide with the aspect ratio kept."""
+    if width <= max_width:
+        return width, height
+    return max_width, max(1, round(height * max_width / width))
+
+
 def _resized(field: np.ndarray, size: tuple[int, int], vector: bool, interpolation: int) -> np.ndarray:
     """``field (h, w[, 2])`` resampled to ``size = (width, height)``, float32; a flow field's vectors
     (``vector``) also scaled to the new pixels."""
@@ -170,9 +180,8 @@ class DISFlow:
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f"DISFlow.prepare: expected an (H, W, 3) image, got shape {rgb.shape}")
         gray = cv2.cvtColor(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
-        h, w = gray.shape
-        if w > self.config.max_width:
-            size = (self.config.max_width, max(1, round(h * self.config.max_width / w)))
+        size = flow_size(gray.shape[1], gray.shape[0], self.config.max_width)
+        if size != gray.shape[::-1]:
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         return FlowImage(gray, texture_confidence(gray, self.config.texture_tau))
 
