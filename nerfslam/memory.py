@@ -1,4 +1,4 @@
-"""Process memory settings for CPU training.
+"""Process memory settings for CPU training, and how much memory the system has left.
 
 A NeRF mapper step allocates and frees some 100 MB of activations and gradients in blocks of
 10-50 MB.  glibc's ``malloc`` serves blocks that large with ``mmap`` and unmaps them on ``free``, so
@@ -42,3 +42,16 @@ def keep_freed_memory() -> bool:
                 _applied = False
         log.debug("keep_freed_memory: %s", "in force" if _applied else "unavailable")
     return _applied
+
+
+def available_memory_bytes() -> int | None:
+    """The memory the system can still give processes without swapping (Linux's ``MemAvailable``),
+    or None where that is not known (other systems)."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None

@@ -10,6 +10,7 @@ seeded_neighbors: 0     # ... and to this many before those, DIS seeded by the p
 fill_smoothness: 0.0    # edge-aware fill of the depths the flow left weak (weight / median information; 0: off; 1 lowered the
                         # mean depth error on all ten benchmark scenes, not on the TUM clip: DenseBAConfig.fill_smoothness)
 global_ba: true         # at the end, one BA over every keyframe, with loop edges between keyframes a window apart or more
+global_ba_max_gb: 0.0   # ... when it fits this many GiB (0: half the memory available then); else the window's BA ends
 loop_edges: 2           # ... to at most 2 earlier keyframes per keyframe
 loop_min_overlap: 0.5   # ... that see at least half of its pixels
 keyframe_flow_px: 2.5   # new keyframe when the mean flow from the last one exceeds this (BA pixels)

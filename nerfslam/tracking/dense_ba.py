@@ -57,12 +57,18 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
 from nerfslam.interfaces import Frame, KeyframePacket
+from nerfslam.memory import available_memory_bytes
 from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, median_residual, project_edges
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.depth_fill import fill_inverse_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair, flow_size
 
 log = logging.getLogger(__name__)
+
+GLOBAL_BA_BYTES = 400
+"""Peak memory of the end's BA per edge and BA pixel: 395 bytes on diorama (392 edges of 4800
+pixels, 744 MB) and 390 on the TUM clip at 640x480 (256 edges of 19200 pixels, 1.9 GB), measured
+as resident memory above that before it."""
 
 _ESTIMATORS = {"ransac": cv2.RANSAC, "lmeds": cv2.LMEDS}
 """The two-view start's robust estimators of the essential matrix (``init_estimator``)."""
@@ -138,6 +144,12 @@ class DenseBAConfig(ComponentConfig):
     as the tracking before it (frames / total time: diorama 15.3 -> 9.5, library 11.5 -> 6.5).  Off,
     the tracker is what the runs before it computed, and their hashes still match (the key is
     hashed only when on)."""
+    global_ba_max_gb: float = 0.0
+    """With ``global_ba``: the most memory (GiB) the end's BA may take, by :data:`GLOBAL_BA_BYTES`
+    per edge and BA pixel; 0 is half of what the system has available when the sequence ends.  A
+    longer sequence ends with the window's BA alone (as ``global_ba: false``), and the log says so:
+    the end's BA holds every edge's Jacobians at once (~2 GB for the 37 keyframes of the TUM clip at
+    640x480), and a long clip's would take the machine's memory and the run with it."""
     loop_edges: int = 2
     """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
     this many keyframes at least ``window`` before it that see the same surfaces: at least
@@ -217,7 +229,7 @@ class DenseBAConfig(ComponentConfig):
     def __post_init__(self) -> None:
         for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
                         ("fixed_keyframes", self.fixed_keyframes >= 1), ("fill_smoothness", self.fill_smoothness >= 0),
-                        ("loop_edges", self.loop_edges >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
+                        ("loop_edges", self.loop_edges >= 0), ("global_ba_max_gb", self.global_ba_max_gb >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
                         ("init_estimator", self.init_estimator in _ESTIMATORS),
@@ -321,6 +333,8 @@ class DenseBATracker:
         ends the sequence: no frame may follow."""
         if not self.initialized:
             return None
+        if self._retired and not self._global_ba_fits():
+            return self._adjust(self.config.final_iterations, self.keyframes[-1].frame_id)
         if self._retired:
             self.keyframes = [kf for kf, _, _ in self._retired] + self.keyframes
             self.poses = torch.cat([torch.stack([pose for _, pose, _ in self._retired]), self.poses])
@@ -330,6 +344,22 @@ class DenseBATracker:
             self._retired = []
             self._add_loop_edges()
         return self._adjust(self.config.final_iterations, self.keyframes[-1].frame_id)
+
+    def _global_ba_fits(self) -> bool:
+        """Whether the end's BA over every keyframe fits ``global_ba_max_gb`` (logged when not): its
+        edges are those stored and at most ``loop_edges`` pairs more per keyframe."""
+        keyframes = len(self._retired) + len(self.keyframes)
+        edges = len(self.edges) + 2 * self.config.loop_edges * max(0, keyframes - self.config.window)
+        need = GLOBAL_BA_BYTES * edges * self.rays.shape[0]
+        available = available_memory_bytes()
+        budget = self.config.global_ba_max_gb * 2**30 or (None if available is None else available / 2)
+        if budget is None or need <= budget:
+            return True
+        log.warning("tracker: no BA over all %d keyframes at the end: its ~%d edges of %d pixels would take ~%.1f GB, "
+                    "more than the %.1f GB of tracker.global_ba_max_gb%s; the window's BA ends the sequence",
+                    keyframes, edges, self.rays.shape[0], need / 2**30, budget / 2**30,
+                    "" if self.config.global_ba_max_gb else " (0: half the memory available now)")
+        return False
 
     def trajectory(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every keyframe so far: ``(frame_ids (K,), poses (K, 4, 4))`` float32, the window's current

@@ -503,3 +503,28 @@ def test_the_ba_grid_stops_growing_at_half_the_flow_resolution(size, grid):
     tracker = DenseBATracker(DenseBAConfig(), Intrinsics(0.9 * width, 0.9 * width, width / 2, height / 2, width, height))
     assert (tracker.ba_intrinsics.width, tracker.ba_intrinsics.height) == grid
     assert tracker.rays.shape == (grid[0] * grid[1], 3)
+
+
+def test_a_global_ba_beyond_its_memory_budget_ends_with_the_window_ba(short_sequence, caplog):
+    """An end BA that would not fit global_ba_max_gb is not attempted: the sequence ends as with
+    global_ba off, bit for bit, and the log says why; a budget it fits runs it over every keyframe."""
+    from nerfslam.tracking.dense_ba import GLOBAL_BA_BYTES
+
+    intrinsics, frames = short_sequence
+    finals = {}
+    for name, overrides in (("off", dict(global_ba=False)), ("over budget", dict(global_ba_max_gb=1e-6)),
+                            ("within budget", dict(global_ba_max_gb=1.0))):
+        config = lookup("tracker", "dense_ba").config_cls(window=4, **overrides)
+        tracker = build("tracker", config, intrinsics=intrinsics, seed=0)
+        for frame in frames:
+            tracker.track(frame.observation())
+        with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
+            caplog.clear()
+            finals[name] = (tracker.finish(), tracker.trajectory(), caplog.text)
+    (off, off_trajectory, _), (skipped, skipped_trajectory, log_text) = finals["off"], finals["over budget"]
+    assert torch.equal(off.poses, skipped.poses) and torch.equal(off.depths, skipped.depths)
+    assert all(torch.equal(a, b) for a, b in zip(off_trajectory, skipped_trajectory))
+    assert "no BA over all" in log_text and "tracker.global_ba_max_gb" in log_text
+    within, (ids, _), log_text = finals["within budget"]
+    assert "no BA over all" not in log_text and torch.equal(within.frame_ids, ids) and len(ids) > 4
+    assert GLOBAL_BA_BYTES * len(tracker.edges) * tracker.rays.shape[0] < 2**30
