@@ -2,7 +2,7 @@
 # dense BA over inverse depth at 1/ba_downsample resolution, marginal covariances from the
 # `covariance` component.
 name: dense_ba
-ba_downsample: 4        # BA grid = image / 4, at most half the flow image (80x60 at 320x240, 160x90 at 1200x680)
+ba_downsample: 4        # BA grid = image / 4, the image counted at most 2x the flow image (80x60 at 320x240, 160x90 at 1200x680)
 window: 8               # keyframes in the optimised window
 fixed_keyframes: 4      # poses of the window's oldest 4 held fixed in its BA (they carry the scale on)
 neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors

@@ -81,10 +81,10 @@ class DenseBAConfig(ComponentConfig):
     name: str = "dense_ba"
     """Registered name."""
     ba_downsample: int = 4
-    """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms), but at most
-    half the flow's image (the frame, at most ``flow.max_width`` wide) in each direction, so that a
-    BA pixel averages at least 2 x 2 flow pixels: 80x60 at 320x240, 160x120 at 640x480, 160x90 (not
-    300x170) at Replica's 1200x680.  On the 300x170 grid, a 60-frame synthetic clip at 1200x680
+    """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms), the image
+    counted at most twice the size of the flow's (the frame, at most ``flow.max_width`` wide): more
+    pixels add nothing the flow measures.  By default a BA pixel then averages at least 2 x 2 flow
+    pixels: 80x60 at 320x240, 160x120 at 640x480, 160x90 (not 300x170) at Replica's 1200x680.  On the 300x170 grid, a 60-frame synthetic clip at 1200x680
     tracked at 0.27 frames/s with a keyframe at 58 of its 60 frames (the keyframe test's
     ``keyframe_flow_px`` is in BA pixels)."""
     window: int = 8
@@ -277,10 +277,10 @@ class DenseBATracker:
         self.intrinsics = intrinsics
         self.covariance = covariance if covariance is not None else MarginalCovariance(MarginalConfig())
         self.device = torch.device(device)
-        # A BA pixel averages at least 2 x 2 flow pixels: a finer grid adds depths the flow does not inform.
+        # The frame counts at most twice the flow's size: more pixels add nothing the flow measures.
         flow_w, flow_h = flow_size(intrinsics.width, intrinsics.height, config.flow.max_width)
-        w = max(8, min(intrinsics.width // config.ba_downsample, flow_w // 2))
-        h = max(8, min(intrinsics.height // config.ba_downsample, flow_h // 2))
+        w = max(8, min(intrinsics.width, 2 * flow_w) // config.ba_downsample)
+        h = max(8, min(intrinsics.height, 2 * flow_h) // config.ba_downsample)
         self.ba_intrinsics = intrinsics.scaled(w, h)
         self.flow = DISFlow(config.flow, w, h)
         # Per-pixel BA terms in float32 (half the memory traffic); poses and the normal equations in float64.

@@ -49,7 +49,7 @@ class FlowConfig:
     DIS call takes 4x the half-resolution one).  -1 is what the runs before it computed."""
     max_width: int = 320
     """Images wider than this are downscaled before the flow is computed (:func:`flow_size`); the
-    dense BA tracker's grid is at most half that size (``ba_downsample``), so that its cost and its
+    dense BA tracker counts a frame at most twice that size (``ba_downsample``), so that its cost and its
     keyframe spacing stop growing with the camera's resolution."""
     fb_sigma_px: float = 0.5
     """Forward-backward error (flow-resolution pixels) at which the confidence falls to exp(-1/2)."""

@@ -494,8 +494,8 @@ def test_global_ba_sends_every_keyframe_with_loop_edges_a_window_apart(short_seq
 @pytest.mark.parametrize("size, grid", [((320, 240), (80, 60)), ((640, 480), (160, 120)), ((1200, 680), (160, 90)),
                                         ((2400, 1360), (160, 90)), ((160, 120), (40, 30))])
 def test_the_ba_grid_stops_growing_at_half_the_flow_resolution(size, grid):
-    """The BA grid is a quarter of the image, but a BA pixel averages at least 2 x 2 pixels of the
-    flow (320 wide at most): past 640 wide, a sharper camera costs the BA nothing more."""
+    """The BA grid is a quarter of the image, but the image counts at most twice the flow's size
+    (320 wide at most): past 640 wide, a sharper camera costs the BA nothing more."""
     from nerfslam.geometry.camera import Intrinsics
     from nerfslam.tracking.dense_ba import DenseBAConfig, DenseBATracker
 
