@@ -93,6 +93,31 @@ class Projection:
     """``(E, n)`` bool, the point lies in front of the target camera."""
 
 
+EDGE_PIXELS_PER_CHUNK = 2**23
+"""Edges times BA pixels that :func:`linearize` and :func:`total_cost` treat at once: their per-pixel
+terms take ~230 bytes per edge and pixel while they are computed (:func:`bundle_adjust_bytes`), so
+the end's BA over a long clip's every keyframe goes through its edges in chunks.  A window (32 edges of 19200 pixels at
+640x480) and the end's BA of the benchmark's 200-frame sequences are one chunk."""
+
+
+def bundle_adjust_bytes(num_edges: int, pixels: int) -> int:
+    """Peak memory of :func:`bundle_adjust` over ``num_edges`` edges of ``pixels`` BA pixels: 170 bytes
+    per edge pixel that its system keeps (the ``E`` blocks, two systems during a relinearisation,
+    the stacked edges) and 230 per edge pixel of the chunk being linearised.  Measured as resident
+    memory above that before the dense tracker's end BA on diorama (392 edges of 4800 pixels): 744
+    MB in one chunk, 386 MB in chunks of 54 edges; on the TUM clip at 640x480, 1.9 GB for 256 edges
+    of 19200 pixels in one chunk."""
+    chunk_edges = max(1, EDGE_PIXELS_PER_CHUNK // max(pixels, 1))
+    return (170 * num_edges + 230 * min(num_edges, chunk_edges)) * pixels
+
+
+def edge_chunks(num_edges: int, pixels: int) -> list[slice]:
+    """Consecutive slices of ``num_edges`` edges of ``pixels`` BA pixels each, of at most
+    :data:`EDGE_PIXELS_PER_CHUNK` edge pixels (at least one edge) each."""
+    step = max(1, EDGE_PIXELS_PER_CHUNK // max(pixels, 1))
+    return [slice(start, min(start + step, num_edges)) for start in range(0, max(num_edges, 1), step)]
+
+
 def project_edges(poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics) -> Projection:
     """Project every source pixel of ``edges`` (poses ``(K, 4, 4)`` camera-to-world, ``inv_depth
     (K, n)``, ``rays (n, 3)`` of the BA grid with intrinsics ``intr``), in ``inv_depth``'s dtype."""
@@ -230,54 +255,9 @@ def linearize(
     num_edges = len(edges)
     device, dtype = inv_depth.device, inv_depth.dtype
     acc = torch.float64  # the system is accumulated in float64 whatever the per-pixel precision
-    proj = project_edges(poses, inv_depth, rays, edges, intr)
-    residual, w, cost = _residuals(edges, proj, options.huber_px)
-
-    # Jacobians in the target camera's frame, one (E, n) plane per component. The rows of dpi/dq are
-    # e_u = fx/z (1, 0, -x/z) and e_v = fy/z (0, 1, -y/z); with P = R_j^T p_w = q + rho R_j^T t_j, a
-    # row's Jacobian in the world twist of pose i is B (P x e, rho e) with B = diag(R_j, R_j), and in
-    # the inverse depth e . dq/drho.
-    Rj = poses[edges.jj, :3, :3].to(dtype)
-    x, y, _ = proj.q.unbind(1)
-    rho, inv_z = proj.rho, proj.inv_z
-    xz, yz = x * inv_z, y * inv_z
-    a_u, a_v = intr.fx * inv_z, intr.fy * inv_z
-    Px, Py, Pz = (proj.q + rho[:, None, :] * (Rj.transpose(1, 2) @ poses[edges.jj, :3, 3:].to(dtype))).unbind(1)
-    J_u = _scaled_rows(a_u, [-Py * xz, Pz + Px * xz, -Py, rho, None, -rho * xz])  # (E, 6, n)
-    J_v = _scaled_rows(a_v, [-(Pz + Py * yz), Px * yz, Px, None, rho, -rho * yz])
-    b = proj.dq_drho
-    Jd_u = a_u * (b[:, 0, None] - xz * b[:, 2, None])  # (E, n)
-    Jd_v = a_v * (b[:, 1, None] - yz * b[:, 2, None])
-    r_u, r_v = residual.unbind(1)
-
-    B = torch.zeros(num_edges, 6, 6, dtype=acc, device=device)
-    B[:, :3, :3] = B[:, 3:, 3:] = Rj.to(acc)
-    wJ_u, wJ_v = J_u * w[:, None, :], J_v * w[:, None, :]
-    H_edge = B @ (wJ_u @ J_u.transpose(1, 2) + wJ_v @ J_v.transpose(1, 2)).to(acc) @ B.transpose(1, 2)  # (E, 6, 6)
-    g_edge = B @ (wJ_u @ r_u[:, :, None] + wJ_v @ r_v[:, :, None]).to(acc)  # (E, 6, 1)
-    wJd_u, wJd_v = w * Jd_u, w * Jd_v
-    E_edge = B.to(dtype) @ (J_u * wJd_u[:, None, :] + J_v * wJd_v[:, None, :])  # (E, 6, n)
-
-    p = torch.zeros(K, n, dtype=dtype, device=device).index_add_(0, edges.ii, wJd_u * Jd_u + wJd_v * Jd_v)
-    informed = int((p > 0).sum())
-    p = options.depth_prior + p.to(acc)
-    g_depth = torch.zeros(K, n, dtype=dtype, device=device).index_add_(0, edges.ii, wJd_u * r_u + wJd_v * r_v).to(acc)
-
     free = free_index(gauge.fixed.to(device))
     N = int((free >= 0).sum())
-    redundancy = 2 * int((proj.valid & (edges.weights > 0)).sum()) - informed - 6 * N
-    squared = r_u.to(acc).square_().add_(r_v.to(acc).square_())  # float64 from the two planes, no (E, 2, n) copies
-    factor = float(squared.mul_(w.to(acc)).sum()) / redundancy if redundancy > 0 else 1.0
     fi, fj = free[edges.ii], free[edges.jj]
-    C4 = torch.zeros(N, N, 6, 6, dtype=acc, device=device)
-    g_pose = torch.zeros(N, 6, dtype=acc, device=device)
-    for a, b, sign in ((fi, fi, 1.0), (fj, fj, 1.0), (fi, fj, -1.0), (fj, fi, -1.0)):
-        keep = (a >= 0) & (b >= 0)
-        C4.index_put_((a[keep], b[keep]), sign * H_edge[keep], accumulate=True)
-    for a, sign in ((fi, 1.0), (fj, -1.0)):
-        keep = a >= 0
-        g_pose.index_add_(0, a[keep], sign * g_edge[keep, :, 0])
-
     # E blocks: depth of i with pose i (+E_edge) and with pose j (-E_edge), merged per (depth, pose).
     depth_kf, pose_kf = edges.ii.repeat(2), torch.cat([fi, fj])
     keep = pose_kf >= 0
@@ -286,12 +266,66 @@ def linearize(
     block_of = torch.full((2 * num_edges,), keys.numel(), dtype=torch.int64, device=device)
     block_of[keep] = inverse
     blocks = torch.zeros(keys.numel() + 1, 6, n, dtype=dtype, device=device)
-    blocks.index_add_(0, block_of[:num_edges], E_edge).index_add_(0, block_of[num_edges:], E_edge, alpha=-1.0)
+    p = torch.zeros(K, n, dtype=dtype, device=device)
+    g_depth = torch.zeros(K, n, dtype=dtype, device=device)
+    C4 = torch.zeros(N, N, 6, 6, dtype=acc, device=device)
+    g_pose = torch.zeros(N, 6, dtype=acc, device=device)
+    observed, weighted_squares, total_cost = 0, 0.0, 0.0
+    for chunk in edge_chunks(num_edges, n):
+        part = Edges(edges.ii[chunk], edges.jj[chunk], edges.targets[chunk], edges.weights[chunk])
+        proj = project_edges(poses, inv_depth, rays, part, intr)
+        residual, w, cost = _residuals(part, proj, options.huber_px)
+
+        # Jacobians in the target camera's frame, one (E, n) plane per component. The rows of dpi/dq are
+        # e_u = fx/z (1, 0, -x/z) and e_v = fy/z (0, 1, -y/z); with P = R_j^T p_w = q + rho R_j^T t_j, a
+        # row's Jacobian in the world twist of pose i is B (P x e, rho e) with B = diag(R_j, R_j), and in
+        # the inverse depth e . dq/drho.
+        Rj = poses[part.jj, :3, :3].to(dtype)
+        x, y, _ = proj.q.unbind(1)
+        rho, inv_z = proj.rho, proj.inv_z
+        xz, yz = x * inv_z, y * inv_z
+        a_u, a_v = intr.fx * inv_z, intr.fy * inv_z
+        Px, Py, Pz = (proj.q + rho[:, None, :] * (Rj.transpose(1, 2) @ poses[part.jj, :3, 3:].to(dtype))).unbind(1)
+        J_u = _scaled_rows(a_u, [-Py * xz, Pz + Px * xz, -Py, rho, None, -rho * xz])  # (E, 6, n)
+        J_v = _scaled_rows(a_v, [-(Pz + Py * yz), Px * yz, Px, None, rho, -rho * yz])
+        b = proj.dq_drho
+        Jd_u = a_u * (b[:, 0, None] - xz * b[:, 2, None])  # (E, n)
+        Jd_v = a_v * (b[:, 1, None] - yz * b[:, 2, None])
+        r_u, r_v = residual.unbind(1)
+
+        B = torch.zeros(len(part), 6, 6, dtype=acc, device=device)
+        B[:, :3, :3] = B[:, 3:, 3:] = Rj.to(acc)
+        wJ_u, wJ_v = J_u * w[:, None, :], J_v * w[:, None, :]
+        H_edge = B @ (wJ_u @ J_u.transpose(1, 2) + wJ_v @ J_v.transpose(1, 2)).to(acc) @ B.transpose(1, 2)  # (E, 6, 6)
+        g_edge = B @ (wJ_u @ r_u[:, :, None] + wJ_v @ r_v[:, :, None]).to(acc)  # (E, 6, 1)
+        wJd_u, wJd_v = w * Jd_u, w * Jd_v
+        E_edge = B.to(dtype) @ (J_u * wJd_u[:, None, :] + J_v * wJd_v[:, None, :])  # (E, 6, n)
+
+        p.index_add_(0, part.ii, wJd_u * Jd_u + wJd_v * Jd_v)
+        g_depth.index_add_(0, part.ii, wJd_u * r_u + wJd_v * r_v)
+        observed += int((proj.valid & (part.weights > 0)).sum())
+        squared = r_u.to(acc).square_().add_(r_v.to(acc).square_())  # float64 from the two planes, no (E, 2, n) copies
+        weighted_squares += float(squared.mul_(w.to(acc)).sum())
+        total_cost += float(cost.sum())
+        ci, cj = fi[chunk], fj[chunk]
+        for a, b, sign in ((ci, ci, 1.0), (cj, cj, 1.0), (ci, cj, -1.0), (cj, ci, -1.0)):
+            keep = (a >= 0) & (b >= 0)
+            C4.index_put_((a[keep], b[keep]), sign * H_edge[keep], accumulate=True)
+        for a, sign in ((ci, 1.0), (cj, -1.0)):
+            keep = a >= 0
+            g_pose.index_add_(0, a[keep], sign * g_edge[keep, :, 0])
+        blocks.index_add_(0, block_of[chunk], E_edge)
+        blocks.index_add_(0, block_of[num_edges:][chunk], E_edge, alpha=-1.0)
+
+    informed = int((p > 0).sum())
+    p = options.depth_prior + p.to(acc)
+    g_depth = g_depth.to(acc)
+    redundancy = 2 * observed - informed - 6 * N
+    factor = weighted_squares / redundancy if redundancy > 0 else 1.0
     blocks = torch.empty(keys.numel(), n, 6, dtype=acc, device=device).copy_(blocks[:-1].transpose(1, 2))  # one copy
 
     C = C4.permute(0, 2, 1, 3).reshape(6 * N, 6 * N)
     g_pose = g_pose.flatten()
-    total_cost = float(cost.sum())
     if gauge.scale_pair is not None:
         a, b = gauge.scale_pair
         r_s, J_s = _scale_residual(poses, a, b, gauge.scale_distance)
@@ -317,8 +351,10 @@ def total_cost(
     poses: torch.Tensor, inv_depth: torch.Tensor, rays: torch.Tensor, edges: Edges, intr: Intrinsics, gauge: Gauge, options: BAOptions
 ) -> float:
     """The robust cost :func:`linearize` minimises, without the Jacobians."""
-    _, _, cost = _residuals(edges, project_edges(poses, inv_depth, rays, edges, intr), options.huber_px)
-    value = float(cost.sum())
+    value = 0.0
+    for chunk in edge_chunks(len(edges), inv_depth.shape[1]):
+        part = Edges(edges.ii[chunk], edges.jj[chunk], edges.targets[chunk], edges.weights[chunk])
+        value += float(_residuals(part, project_edges(poses, inv_depth, rays, part, intr), options.huber_px)[2].sum())
     if gauge.scale_pair is not None:
         r_s, _ = _scale_residual(poses, *gauge.scale_pair, gauge.scale_distance)
         value += 0.5 * options.scale_prior * float(r_s) ** 2

@@ -508,7 +508,7 @@ def test_the_ba_grid_stops_growing_at_half_the_flow_resolution(size, grid):
 def test_a_global_ba_beyond_its_memory_budget_ends_with_the_window_ba(short_sequence, caplog):
     """An end BA that would not fit global_ba_max_gb is not attempted: the sequence ends as with
     global_ba off, bit for bit, and the log says why; a budget it fits runs it over every keyframe."""
-    from nerfslam.tracking.dense_ba import GLOBAL_BA_BYTES
+    from nerfslam.tracking.ba_problem import bundle_adjust_bytes
 
     intrinsics, frames = short_sequence
     finals = {}
@@ -527,4 +527,26 @@ def test_a_global_ba_beyond_its_memory_budget_ends_with_the_window_ba(short_sequ
     assert "no BA over all" in log_text and "tracker.global_ba_max_gb" in log_text
     within, (ids, _), log_text = finals["within budget"]
     assert "no BA over all" not in log_text and torch.equal(within.frame_ids, ids) and len(ids) > 4
-    assert GLOBAL_BA_BYTES * len(tracker.edges) * tracker.rays.shape[0] < 2**30
+    assert bundle_adjust_bytes(len(tracker.edges), tracker.rays.shape[0]) < 2**30
+
+
+def test_the_system_built_in_chunks_of_edges_is_the_system_built_at_once(monkeypatch):
+    """linearize and total_cost go through a long clip's edges in chunks: the same normal equations,
+    variance factor and cost, to float rounding, with one edge per chunk as with all at once."""
+    from nerfslam.tracking import ba_problem
+
+    poses, inv_depth, rays, edges, intr = make_problem(keyframes=4, seed=3)
+    inv_depth = inv_depth * (1.0 + 0.05 * torch.randn(inv_depth.shape, generator=torch.Generator().manual_seed(0)))
+    gauge = Gauge.first_fixed(poses, torch.tensor([True, False, False, False]))
+    options = BAOptions()
+    whole, whole_cost = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+    whole_total = ba_problem.total_cost(poses, inv_depth, rays, edges, intr, gauge, options)
+    monkeypatch.setattr(ba_problem, "EDGE_PIXELS_PER_CHUNK", 1)
+    assert len(ba_problem.edge_chunks(len(edges), inv_depth.shape[1])) == len(edges) > 1
+    chunked, chunked_cost = linearize(poses, inv_depth, rays, edges, intr, gauge, options)
+    for name in ("C", "p", "g_pose", "g_depth", "block_depth", "block_pose", "blocks"):
+        torch.testing.assert_close(getattr(chunked, name), getattr(whole, name), rtol=1e-6, atol=1e-9, msg=name)
+    assert chunked.variance_factor == pytest.approx(whole.variance_factor, rel=1e-9)
+    assert chunked_cost == pytest.approx(whole_cost, rel=1e-9)
+    assert ba_problem.total_cost(poses, inv_depth, rays, edges, intr, gauge, options) == pytest.approx(whole_total, rel=1e-9)
+    assert whole_cost > 0 and whole.g_depth.abs().max() > 0  # off the solution: the right-hand side is compared too
