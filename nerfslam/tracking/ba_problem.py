@@ -95,20 +95,10 @@ class Projection:
 
 EDGE_PIXELS_PER_CHUNK = 2**23
 """Edges times BA pixels that :func:`linearize` and :func:`total_cost` treat at once: their per-pixel
-terms take ~230 bytes per edge and pixel while they are computed (:func:`bundle_adjust_bytes`), so
-the end's BA over a long clip's every keyframe goes through its edges in chunks.  A window (32 edges of 19200 pixels at
+terms take ~220 bytes per edge and pixel while they are computed, so the end's BA over a long
+clip's every keyframe goes through its edges in chunks (on diorama, in chunks of 54 edges: 386 MB
+above the level before it, against 744 MB in one).  A window (32 edges of 19200 pixels at
 640x480) and the end's BA of the benchmark's 200-frame sequences are one chunk."""
-
-
-def bundle_adjust_bytes(num_edges: int, pixels: int) -> int:
-    """Peak memory of :func:`bundle_adjust` over ``num_edges`` edges of ``pixels`` BA pixels: 170 bytes
-    per edge pixel that its system keeps (the ``E`` blocks, two systems during a relinearisation,
-    the stacked edges) and 230 per edge pixel of the chunk being linearised.  Measured as resident
-    memory above that before the dense tracker's end BA on diorama (392 edges of 4800 pixels): 744
-    MB in one chunk, 386 MB in chunks of 54 edges; on the TUM clip at 640x480, 1.9 GB for 256 edges
-    of 19200 pixels in one chunk."""
-    chunk_edges = max(1, EDGE_PIXELS_PER_CHUNK // max(pixels, 1))
-    return (170 * num_edges + 230 * min(num_edges, chunk_edges)) * pixels
 
 
 def edge_chunks(num_edges: int, pixels: int) -> list[slice]:

@@ -58,13 +58,19 @@ from nerfslam.geometry.camera import Intrinsics
 from nerfslam.geometry.lie import se3_inverse
 from nerfslam.interfaces import Frame, KeyframePacket
 from nerfslam.memory import available_memory_bytes
-from nerfslam.tracking.ba_problem import (BAOptions, Edges, Gauge, bundle_adjust, bundle_adjust_bytes, median_residual,
-                                          project_edges)
+from nerfslam.tracking.ba_problem import BAOptions, Edges, Gauge, bundle_adjust, median_residual, project_edges
 from nerfslam.tracking.covariance import CovarianceEstimator, MarginalConfig, MarginalCovariance, upsample_depth
 from nerfslam.tracking.depth_fill import fill_inverse_depth
 from nerfslam.tracking.flow import DISFlow, FlowConfig, FlowImage, FlowPair, flow_size
 
 log = logging.getLogger(__name__)
+
+END_BYTES_PER_EDGE_PIXEL = 620
+"""Peak memory of :meth:`DenseBATracker.finish` with ``global_ba`` per edge and BA pixel (its BA, the
+covariances, the last packet of every keyframe), measured as resident memory above that before it:
+6.1 GB on office's 300-frame, 13.8 m path (261 keyframes, 2048 edges of 4800 pixels), the largest
+measured; 395 bytes on diorama (54 keyframes, 392 edges) and 390 on the TUM clip at 640x480 (37
+keyframes, 256 edges of 19200 pixels)."""
 
 _ESTIMATORS = {"ransac": cv2.RANSAC, "lmeds": cv2.LMEDS}
 """The two-view start's robust estimators of the essential matrix (``init_estimator``)."""
@@ -141,12 +147,11 @@ class DenseBAConfig(ComponentConfig):
     the tracker is what the runs before it computed, and their hashes still match (the key is
     hashed only when on)."""
     global_ba_max_gb: float = 0.0
-    """With ``global_ba``: the most memory (GiB) the end's BA may take
-    (:func:`~nerfslam.tracking.ba_problem.bundle_adjust_bytes`); 0 is half of what the system has
-    available when the sequence ends.  A longer sequence ends with the window's BA alone (as
-    ``global_ba: false``), and the log says so, instead of taking the machine's memory and the run
-    with it: the end's system keeps 170 bytes per edge and BA pixel (~1 GB for the 37 keyframes of
-    the TUM clip at 640x480)."""
+    """With ``global_ba``: the most memory (GiB) the end's BA may take, by
+    :data:`END_BYTES_PER_EDGE_PIXEL`; 0 is half of what the system has available when the sequence
+    ends.  A longer sequence ends with the window's BA alone (as ``global_ba: false``), and the log
+    says so, instead of taking the machine's memory and the run with it (a few hundred keyframes at
+    640x480 would need more than 24 GB)."""
     loop_edges: int = 2
     """With ``global_ba``: each keyframe gets seeded flow edges (as ``seeded_neighbors``) to at most
     this many keyframes at least ``window`` before it that see the same surfaces: at least
@@ -347,7 +352,7 @@ class DenseBATracker:
         edges are those stored and at most ``loop_edges`` pairs more per keyframe."""
         keyframes = len(self._retired) + len(self.keyframes)
         edges = len(self.edges) + 2 * self.config.loop_edges * max(0, keyframes - self.config.window)
-        need = bundle_adjust_bytes(edges, self.rays.shape[0])
+        need = END_BYTES_PER_EDGE_PIXEL * edges * self.rays.shape[0]
         available = available_memory_bytes()
         budget = self.config.global_ba_max_gb * 2**30 or (None if available is None else available / 2)
         if budget is None or need <= budget:

@@ -508,7 +508,7 @@ def test_the_ba_grid_stops_growing_at_half_the_flow_resolution(size, grid):
 def test_a_global_ba_beyond_its_memory_budget_ends_with_the_window_ba(short_sequence, caplog):
     """An end BA that would not fit global_ba_max_gb is not attempted: the sequence ends as with
     global_ba off, bit for bit, and the log says why; a budget it fits runs it over every keyframe."""
-    from nerfslam.tracking.ba_problem import bundle_adjust_bytes
+    from nerfslam.tracking.dense_ba import END_BYTES_PER_EDGE_PIXEL
 
     intrinsics, frames = short_sequence
     finals = {}
@@ -527,7 +527,7 @@ def test_a_global_ba_beyond_its_memory_budget_ends_with_the_window_ba(short_sequ
     assert "no BA over all" in log_text and "tracker.global_ba_max_gb" in log_text
     within, (ids, _), log_text = finals["within budget"]
     assert "no BA over all" not in log_text and torch.equal(within.frame_ids, ids) and len(ids) > 4
-    assert bundle_adjust_bytes(len(tracker.edges), tracker.rays.shape[0]) < 2**30
+    assert END_BYTES_PER_EDGE_PIXEL * len(tracker.edges) * tracker.rays.shape[0] < 2**30
 
 
 def test_the_system_built_in_chunks_of_edges_is_the_system_built_at_once(monkeypatch):
