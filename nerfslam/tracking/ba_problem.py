@@ -47,6 +47,10 @@ class Edges:
     def __len__(self) -> int:
         return int(self.ii.shape[0])
 
+    def __getitem__(self, rows: slice) -> "Edges":
+        """The edges ``rows`` (views, no copies)."""
+        return Edges(self.ii[rows], self.jj[rows], self.targets[rows], self.weights[rows])
+
 
 @dataclasses.dataclass
 class BAOptions:
@@ -262,7 +266,7 @@ def linearize(
     g_pose = torch.zeros(N, 6, dtype=acc, device=device)
     observed, weighted_squares, total_cost = 0, 0.0, 0.0
     for chunk in edge_chunks(num_edges, n):
-        part = Edges(edges.ii[chunk], edges.jj[chunk], edges.targets[chunk], edges.weights[chunk])
+        part = edges[chunk]
         proj = project_edges(poses, inv_depth, rays, part, intr)
         residual, w, cost = _residuals(part, proj, options.huber_px)
 
@@ -343,7 +347,7 @@ def total_cost(
     """The robust cost :func:`linearize` minimises, without the Jacobians."""
     value = 0.0
     for chunk in edge_chunks(len(edges), inv_depth.shape[1]):
-        part = Edges(edges.ii[chunk], edges.jj[chunk], edges.targets[chunk], edges.weights[chunk])
+        part = edges[chunk]
         value += float(_residuals(part, project_edges(poses, inv_depth, rays, part, intr), options.huber_px)[2].sum())
     if gauge.scale_pair is not None:
         r_s, _ = _scale_residual(poses, *gauge.scale_pair, gauge.scale_distance)

@@ -86,9 +86,9 @@ class DenseBAConfig(ComponentConfig):
     """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms), the image
     counted at most twice the size of the flow's (the frame, at most ``flow.max_width`` wide): more
     pixels add nothing the flow measures.  By default a BA pixel then averages at least 2 x 2 flow
-    pixels: 80x60 at 320x240, 160x120 at 640x480, 160x90 (not 300x170) at Replica's 1200x680.  On the 300x170 grid, a 60-frame synthetic clip at 1200x680
-    tracked at 0.27 frames/s with a keyframe at 58 of its 60 frames (the keyframe test's
-    ``keyframe_flow_px`` is in BA pixels)."""
+    pixels: 80x60 at 320x240, 160x120 at 640x480, 160x90 (not 300x170) at Replica's 1200x680.  On
+    the 300x170 grid, a 60-frame synthetic clip at 1200x680 tracked at 0.27 frames/s with a
+    keyframe at 58 of its 60 frames (the keyframe test's ``keyframe_flow_px`` is in BA pixels)."""
     window: int = 8
     """Keyframes in the optimised window (the oldest leaves it beyond this)."""
     fixed_keyframes: int = 4
@@ -231,7 +231,8 @@ class DenseBAConfig(ComponentConfig):
     def __post_init__(self) -> None:
         for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
                         ("fixed_keyframes", self.fixed_keyframes >= 1), ("fill_smoothness", self.fill_smoothness >= 0),
-                        ("loop_edges", self.loop_edges >= 0), ("global_ba_max_gb", self.global_ba_max_gb >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
+                        ("loop_edges", self.loop_edges >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
+                        ("global_ba_max_gb", self.global_ba_max_gb >= 0),
                         ("neighbors", self.neighbors >= 1), ("init_subsets", self.init_subsets >= 0),
                         ("init_max_disagreement_deg", 0 < self.init_max_disagreement_deg <= 180),
                         ("init_estimator", self.init_estimator in _ESTIMATORS),
@@ -240,7 +241,7 @@ class DenseBAConfig(ComponentConfig):
                         ("lost_max_residual_px", self.lost_max_residual_px >= 0)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
-                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], neighbors >= 1, init_subsets >= 0, "
+                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], global_ba_max_gb >= 0, neighbors >= 1, init_subsets >= 0, "
                                   f"init_max_disagreement_deg in (0, 180], init_estimator in {sorted(_ESTIMATORS)}, init_min_consistent and lost_min_consistent in [0, 1], lost_max_residual_px >= 0)")
 
 
@@ -335,9 +336,7 @@ class DenseBATracker:
         ends the sequence: no frame may follow."""
         if not self.initialized:
             return None
-        if self._retired and not self._global_ba_fits():
-            return self._adjust(self.config.final_iterations, self.keyframes[-1].frame_id)
-        if self._retired:
+        if self._retired and self._global_ba_fits():
             self.keyframes = [kf for kf, _, _ in self._retired] + self.keyframes
             self.poses = torch.cat([torch.stack([pose for _, pose, _ in self._retired]), self.poses])
             self.inv_depth = torch.cat([torch.stack([rho for _, _, rho in self._retired]), self.inv_depth])

@@ -387,7 +387,7 @@ def test_unmeasured_pixels_start_at_the_median_depth(short_sequence):
 @pytest.mark.parametrize("override", ["tracker.window=1", "tracker.init_subsets=-1", "tracker.init_min_consistent=1.5",
                                       "tracker.fixed_keyframes=0", "tracker.fill_smoothness=-1",
                                       "tracker.loop_min_overlap=0", "tracker.loop_edges=-1",
-                                      "tracker.lost_max_residual_px=-1"])
+                                      "tracker.lost_max_residual_px=-1", "tracker.global_ba_max_gb=-1"])
 def test_bad_tracker_settings_fail_when_the_config_loads(override):
     """Before any run starts (so --dry-run catches them), naming the key."""
     from pathlib import Path
