@@ -54,7 +54,8 @@ class RunResults(Callback):
         metrics["tracker_ate_rmse_cm"] = tracker_alignment["ate_rmse_cm"]
         if "alignment_error" in tracker_alignment:
             metrics["tracker_alignment_error"] = tracker_alignment["alignment_error"]
-        metrics.update(tracker_depth_metrics(self.depths, parts.sequence.ground_truth, tracker_sim3.scale))
+        if tracker_alignment["sim3_scale"] is not None:  # None: no ground-truth pose, so no metric scale
+            metrics.update(tracker_depth_metrics(self.depths, parts.sequence.ground_truth, tracker_sim3.scale))
         if cfg.log.save_mapper:
             parts.mapper.save(run_dir)
         score_mesh = cfg.eval.mesh_metrics and parts.sequence.ground_truth.mesh_path is not None

@@ -96,7 +96,9 @@ class Evaluator:
         A trajectory that cannot be aligned with its orientations (mirrored: translation against
         rotation, as a monocular start that picked the wrong decomposition gives) is no reason to
         lose the run: the centres' Umeyama Sim(3) stands in, or the identity when there is none, and
-        ``alignment_error`` in the result says what failed and what was used instead.
+        ``alignment_error`` in the result says what failed and what was used instead.  With no
+        keyframe's ground-truth pose (a clip recorded without it) the map's scale is unknown:
+        ``sim3_scale`` is None, and depth is not scored.
         """
         gt = torch.from_numpy(self.sequence.ground_truth.poses[frame_ids.numpy()])
         known = torch.isfinite(gt).all(dim=(1, 2)) & torch.isfinite(poses).all(dim=(1, 2))
@@ -117,7 +119,7 @@ class Evaluator:
             sim3 = centres_sim3 if centres_sim3 is not None else Sim3.identity()
             extra["alignment_error"] = f"{err}; evaluated with {fallback} instead"
             log.warning("alignment with orientations failed: %s", extra["alignment_error"])
-        extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale)
+        extra.update(ate_rmse_cm=rmse * 100.0, sim3_scale=sim3.scale if len(gt_c) else None)
         return sim3, extra
 
     def ground_truth_pose_in_map(self, index: int, to_map: Sim3, novel: bool = False) -> torch.Tensor:
@@ -174,16 +176,17 @@ class Evaluator:
         stride = 1 if final else self.config.schedule_pixel_stride
         for protocol, pairs in views.items():
             if pairs:
-                result[protocol] = self._score(mapper, protocol, pairs, sim3.scale, stride)
+                result[protocol] = self._score(mapper, protocol, pairs, result["sim3_scale"], stride)
             elif final:
                 log.warning("eval: no %s view to render (every candidate is a keyframe?); the protocol is "
                             "missing from this run's results", protocol)
         return result
 
-    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float,
+    def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float | None,
                stride: int) -> dict:
         """Scores of ``protocol``'s views ``pairs`` (index, map-frame c2w) at every ``stride``-th
-        pixel, reusing a kept render of the same view from the same pose at the same stride."""
+        pixel, reusing a kept render of the same view from the same pose at the same stride; depth
+        is scored only with a ``scale`` (map units to metres)."""
         intrinsics, first = self.intrinsics.subsampled(stride), stride // 2
         per_frame: dict[str, list[float]] = {"psnr": [], "ssim": [], "depth_l1_cm": [], "depth_l1_covered_cm": [],
                                              "depth_coverage": []}
@@ -197,7 +200,7 @@ class Evaluator:
             per_frame["psnr"].append(psnr(pred_rgb, rgb))
             # A view subsampled below SSIM's window has none (the final evaluation's full views do).
             per_frame["ssim"].append(ssim(pred_rgb, rgb) if min(rgb.shape[:2]) >= SSIM_MIN_SIDE else None)
-            if (depth > 0).any():
+            if scale is not None and (depth > 0).any():
                 for key, value in depth_errors(render.depth.to(self.device) * scale, depth).items():
                     per_frame[key].append(value)
         # A frame with nothing covered has no covered L1: averaged over the frames that have one.

@@ -168,3 +168,18 @@ def test_name_order_compares_frame_numbers_by_value(tmp_path):
     poses = np.repeat(np.eye(4)[None], 3, axis=0)
     poses[:, 0, 3] = [10.0, 1.0, 2.0]  # frame 10, frame 1, frame 2 on a line
     assert capture_order(["f10.png", "f1.png", "f2.png"], poses, "auto", tmp_path) == [1, 2, 0]
+
+
+def test_tum_without_groundtruth_reads_every_frame_with_unknown_poses(tiny_scene, tmp_path, caplog):
+    """A clip recorded without ground truth (no groundtruth.txt) is read whole, its poses unknown (NaN),
+    and the log says what that leaves out."""
+    source = replica(tiny_scene)
+    write_tum(tmp_path / "tum", source)
+    (tmp_path / "tum" / "groundtruth.txt").unlink()
+    K = source.intrinsics
+    with caplog.at_level("WARNING", logger="nerfslam.data.formats.tum"):
+        back = build("dataset", TUMConfig(name="tum", path=str(tmp_path / "tum"), fx=K.fx, fy=K.fy, cx=K.cx, cy=K.cy,
+                                          image_width=K.width, image_height=K.height))
+    assert len(back) == len(source) and np.isnan(back.ground_truth.poses).all()
+    np.testing.assert_array_equal(back[3].rgb, source[3].rgb)
+    assert "no groundtruth.txt" in caplog.text

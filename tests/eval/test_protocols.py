@@ -195,3 +195,23 @@ def test_scheduled_evaluations_score_every_stride_th_pixel_of_the_full_render(st
             assert per_frame["ssim"][k] is None  # 12x9 or 8x6: smaller than SSIM's window
             expected = depth_errors(full.depth[cut] * final["sim3_scale"], torch.from_numpy(truth_depth)[cut])
             assert per_frame["depth_l1_cm"][k] == pytest.approx(expected["depth_l1_cm"], rel=1e-4)
+
+
+def test_a_clip_without_ground_truth_poses_is_scored_on_its_colour_alone():
+    """No keyframe has a ground-truth pose: the map's scale is unknown, so depth is not scored (in map
+    units it would read as metres), held-out views cannot be placed, and PSNR of the train views
+    stands."""
+    world = world_poses(20, seed=0)
+    mapper = MapOfWall([0, 4, 8, 12, 16], world)
+
+    class UnposedWall(WallSequence):
+        def __getitem__(self, i: int) -> Frame:
+            rgb, depth = view_of_wall(world[i])
+            return Frame(i, i / 30.0, rgb, depth, None, K)
+
+    sequence = UnposedWall(np.full_like(world, np.nan))
+    result = Evaluator(sequence, EvalConfig(protocols=["train_views", "held_out"])).evaluate(mapper)
+    assert result["sim3_scale"] is None and "no keyframe has a ground-truth pose" in result["alignment_error"]
+    assert "held_out" not in result
+    assert result["train_views"]["depth_l1_cm"] is None and result["train_views"]["depth_coverage"] is None
+    assert result["train_views"]["psnr"] > 60

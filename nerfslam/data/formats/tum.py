@@ -1,7 +1,9 @@
 """TUM RGB-D: reader (``dataset.name: tum``), and writers for sequences and trajectory files.
 
 A sequence folder holds ``rgb.txt`` and ``depth.txt`` (``timestamp path`` lines), ``groundtruth.txt``
-(``timestamp tx ty tz qx qy qz qw``, camera-to-world, OpenCV axes) and the images they list; depth
+(``timestamp tx ty tz qx qy qz qw``, camera-to-world, OpenCV axes; without it, as for a clip
+recorded without motion capture, the poses are unknown and the evaluation leaves out ATE, held-out
+views and depth metrics) and the images they list; depth
 PNGs hold metres x 5000, 0 = invalid.  RGB and depth are paired by ``associations.txt``
 (``rgb_ts rgb_path depth_ts depth_path``, as TUM's associate.py writes it) when present, else by
 nearest timestamp within ``associate_tolerance``.  Poses are interpolated (slerp) between the
@@ -84,9 +86,14 @@ class TUMDataset(Sequence):
             raise DataError(f"{root}: dataset folder not found (dataset.path)")
         intrinsics, distortion = tum_camera(config, root)
         rgb_ts, rgb, depth = _associate(root, config.associate_tolerance)
-        gt_ts, gt_poses = read_tum_trajectory(root / "groundtruth.txt")
-        poses = interpolate_poses(gt_ts, gt_poses, rgb_ts, config.pose_tolerance)
-        missing = np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))
+        if (root / "groundtruth.txt").is_file():
+            gt_ts, gt_poses = read_tum_trajectory(root / "groundtruth.txt")
+            poses = interpolate_poses(gt_ts, gt_poses, rgb_ts, config.pose_tolerance)
+            missing = np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))
+        else:
+            log.warning("%s: no groundtruth.txt: the frames have no ground-truth poses, so ATE, held-out views "
+                        "and depth metrics (which need the map's scale) are left out", root)
+            poses, missing = np.full((len(rgb), 4, 4), np.nan), np.zeros(0, dtype=np.int64)
         if missing.size:
             if config.missing_pose == "error":
                 k = int(missing[0])
