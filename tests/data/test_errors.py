@@ -49,11 +49,14 @@ def test_missing_folder(tmp_path):
 
 
 def test_missing_files(scene_copy, tum_copy):
+    """(A TUM folder without groundtruth.txt is a clip without ground truth, not an error: see
+    test_tum_without_groundtruth_reads_every_frame_with_unknown_poses.)"""
     (scene_copy / "results" / "depth000004.png").unlink()
     with pytest.raises(DataError, match=r"depth000004.png: frame 4: depth file not found"):
         replica(scene_copy)
-    (tum_copy / "groundtruth.txt").unlink()
-    with pytest.raises(DataError, match=r"groundtruth.txt: file not found"):
+    (tum_copy / "associations.txt").unlink()
+    (tum_copy / "rgb.txt").unlink()
+    with pytest.raises(DataError, match=r"rgb.txt"):
         tum(tum_copy)
 
 
