@@ -49,9 +49,7 @@ def available_memory_bytes() -> int | None:
     or None where that is not known (other systems)."""
     try:
         with open("/proc/meminfo") as meminfo:
-            for line in meminfo:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+            lines = meminfo.readlines()
+    except OSError:  # no /proc: not Linux
+        return None
+    return next((int(line.split()[1]) * 1024 for line in lines if line.startswith("MemAvailable:")), None)
