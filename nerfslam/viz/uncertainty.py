@@ -67,13 +67,19 @@ def depth_errors(run_dir: Path) -> DepthErrors:
     """Compare the saved window's depths with the dataset's ground-truth depth.
 
     The dataset is rebuilt from the run's config.  A tracker with its own map scale is brought to
-    metres by the evaluation's Sim(3) scale (``metrics.sim3_scale`` in results.json).
+    metres by the evaluation's Sim(3) scale (``metrics.sim3_scale`` in results.json); without one
+    (no keyframe had a ground-truth pose, or the run ended before its evaluation) its depths have no
+    metric scale to compare, and this raises ValueError.
     """
     window = read_keyframes(run_dir)
     sigma = depth_sigma(window)
     scale = 1.0
     if map_unit(run_dir) != "m":
-        scale = float(read_results(run_dir).get("metrics", {}).get("sim3_scale") or 1.0)
+        scale = read_results(run_dir).get("metrics", {}).get("sim3_scale")
+        if scale is None:
+            raise ValueError(f"{run_dir}: its tracker maps in its own units and results.json has no metrics.sim3_scale "
+                             "(no keyframe with a ground-truth pose, or no evaluation): its depths cannot be put in metres")
+        scale = float(scale)
     ground_truth = open_sequence(run_dir).ground_truth
     all_sigma, all_error = [], []
     for k, frame_id in enumerate(window.frame_ids.tolist()):

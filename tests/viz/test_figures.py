@@ -161,6 +161,19 @@ def test_depth_errors_bring_map_units_to_metres(runs, tmp_path, monkeypatch):
     np.testing.assert_allclose(scaled.error, reference.error, atol=1e-5)
 
 
+def test_depth_errors_refuse_a_map_without_metric_scale(runs, tmp_path, monkeypatch):
+    """A run in map units whose evaluation found no Sim(3) scale (no ground-truth pose) is refused,
+    not plotted as if its map units were metres."""
+    run = tmp_path / "run"
+    shutil.copytree(runs[1], run)
+    results = json.loads((run / "results.json").read_text())
+    results["metrics"]["sim3_scale"] = None
+    (run / "results.json").write_text(json.dumps(results))
+    monkeypatch.setattr("nerfslam.viz.uncertainty.map_unit", lambda _: "map units")
+    with pytest.raises(ValueError, match=r"run: .*no metrics.sim3_scale"):
+        depth_errors(run)
+
+
 def test_behind_cameras_view_needs_cameras():
     with pytest.raises(ValueError, match="needs camera poses"):
         point_cloud_image(np.zeros((3, 3)), np.zeros((3, 3)), view="behind_cameras")
