@@ -56,8 +56,8 @@ quick run)."""
 
 QUICK_SYNTHETIC = ("dataset.frames=32", "dataset.width=160", "dataset.height=120", "dataset.supersample=1",
                    *QUICK_EVAL)
-"""A synthetic experiment under ``--quick``: a short, small sequence (at 80x60 the dense BA tracker's
-1/4-resolution flow is 20x15 pixels and never moves 2.5 px in 32 frames: no keyframe)."""
+"""A synthetic experiment under ``--quick``: a short, small sequence (the dense BA tracker's grid is
+80x60 there, as at 320x240: ``tracker.ba_min_width``)."""
 
 QUICK_TUM = ("dataset.stop=32", *QUICK_EVAL)
 """The TUM clip under ``--quick``: its first 32 frames at the config's 320x240 (at 160x120 the slow

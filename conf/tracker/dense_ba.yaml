@@ -3,6 +3,7 @@
 # `covariance` component.
 name: dense_ba
 ba_downsample: 4        # BA grid = image / 4, the image counted at most 2x the flow image (80x60 at 320x240, 160x90 at 1200x680)
+ba_min_width: 80        # ... but at least 80 wide (the image's width if narrower): 80x60 at 160x120; flow thresholds are in BA px
 window: 8               # keyframes in the optimised window
 fixed_keyframes: 4      # poses of the window's oldest 4 held fixed in its BA (they carry the scale on)
 neighbors: 2            # flow edges (both ways) from each new keyframe to its predecessors

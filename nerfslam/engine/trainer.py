@@ -89,7 +89,8 @@ class Trainer:
                         self._receive(state, mapper, event)
                 if state.keyframes == 0:
                     if state.tracking_done:
-                        raise RuntimeError(f"the tracker made no keyframe from {state.frame_count} frames")
+                        raise RuntimeError(f"the tracker made no keyframe from {state.frame_count} frames "
+                                           "(a still camera, too short a clip, or too little motion: see the tracker's log)")
                     continue
                 if state.tracking_done and self._budget_spent(state):
                     break

@@ -85,10 +85,18 @@ class DenseBAConfig(ComponentConfig):
     ba_downsample: int = 4
     """The BA grid is the image downsampled by this factor (4 or 8 in DROID-SLAM terms), the image
     counted at most twice the size of the flow's (the frame, at most ``flow.max_width`` wide): more
-    pixels add nothing the flow measures.  By default a BA pixel then averages at least 2 x 2 flow
+    pixels add nothing the flow measures; a smaller factor where the grid would be narrower than
+    ``ba_min_width``.  By default a BA pixel then averages at least 2 x 2 flow
     pixels: 80x60 at 320x240, 160x120 at 640x480, 160x90 (not 300x170) at Replica's 1200x680.  On
     the 300x170 grid, a 60-frame synthetic clip at 1200x680 tracked at 0.27 frames/s with a
     keyframe at 58 of its 60 frames (the keyframe test's ``keyframe_flow_px`` is in BA pixels)."""
+    ba_min_width: int = 80
+    """The BA grid is at least this wide (the image's width if narrower): ``ba_downsample`` gives way
+    below it.  The flow thresholds are in BA pixels (``keyframe_flow_px``, ``init_max_flow_px``,
+    ``lost_max_residual_px``) and were set on the 80x60 grid of 320x240 frames; on a coarser grid
+    they grow as a share of the image.  At 160x120 frames a 40x30 grid's ``keyframe_flow_px`` of 2.5
+    is 6 % of the width: the TUM teddy clip's slow start passed it at two of its 100 frames, whose
+    starts failed, and the run ended without a keyframe (on the 80x60 grid: 16 keyframes, ATE 1.04 cm)."""
     window: int = 8
     """Keyframes in the optimised window (the oldest leaves it beyond this)."""
     fixed_keyframes: int = 4
@@ -229,7 +237,8 @@ class DenseBAConfig(ComponentConfig):
     """The DIS flow frontend."""
 
     def __post_init__(self) -> None:
-        for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("window", self.window >= 2),
+        for key, ok in (("ba_downsample", self.ba_downsample >= 1), ("ba_min_width", self.ba_min_width >= 1),
+                        ("window", self.window >= 2),
                         ("fixed_keyframes", self.fixed_keyframes >= 1), ("fill_smoothness", self.fill_smoothness >= 0),
                         ("loop_edges", self.loop_edges >= 0), ("loop_min_overlap", 0 < self.loop_min_overlap <= 1),
                         ("global_ba_max_gb", self.global_ba_max_gb >= 0),
@@ -241,7 +250,7 @@ class DenseBAConfig(ComponentConfig):
                         ("lost_max_residual_px", self.lost_max_residual_px >= 0)):
             if not ok:
                 raise ConfigError(f"tracker.{key}: {getattr(self, key)!r} is out of range "
-                                  "(ba_downsample >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], global_ba_max_gb >= 0, neighbors >= 1, init_subsets >= 0, "
+                                  "(ba_downsample >= 1, ba_min_width >= 1, window >= 2, fixed_keyframes >= 1, fill_smoothness >= 0, loop_edges >= 0, loop_min_overlap in (0, 1], global_ba_max_gb >= 0, neighbors >= 1, init_subsets >= 0, "
                                   f"init_max_disagreement_deg in (0, 180], init_estimator in {sorted(_ESTIMATORS)}, init_min_consistent and lost_min_consistent in [0, 1], lost_max_residual_px >= 0)")
 
 
@@ -282,8 +291,9 @@ class DenseBATracker:
         self.device = torch.device(device)
         # The frame counts at most twice the flow's size: more pixels add nothing the flow measures.
         flow_w, flow_h = flow_size(intrinsics.width, intrinsics.height, config.flow.max_width)
-        w = max(8, min(intrinsics.width, 2 * flow_w) // config.ba_downsample)
-        h = max(8, min(intrinsics.height, 2 * flow_h) // config.ba_downsample)
+        base_w, base_h = min(intrinsics.width, 2 * flow_w), min(intrinsics.height, 2 * flow_h)
+        factor = min(config.ba_downsample, max(1, base_w // config.ba_min_width))
+        w, h = base_w // factor, base_h // factor
         self.ba_intrinsics = intrinsics.scaled(w, h)
         self.flow = DISFlow(config.flow, w, h)
         # Per-pixel BA terms in float32 (half the memory traffic); poses and the normal equations in float64.
@@ -302,6 +312,9 @@ class DenseBATracker:
         self._lost_since: int | None = None  # the first lost frame while tracking is lost
         self._lost_tries = 0  # older keyframes tried since then (see _anchor)
         self._history: dict[int, torch.Tensor] = {}
+        self._frames = 0  # frames given to track()
+        self._largest_start_flow = 0.0  # before the start: the largest mean flow (BA pixels) from the first frame
+        self._rejected_starts = 0  # before the start: keyframe candidates whose two-view start failed
         # With global_ba: keyframes that left the window, their last poses (4, 4) and inverse depths (n,).
         self._retired: list[tuple[_BAKeyframe, torch.Tensor, torch.Tensor]] = []
 
@@ -313,6 +326,7 @@ class DenseBATracker:
         if frame.rgb.shape != (self.intrinsics.height, self.intrinsics.width, 3):
             raise ValueError(f"frame {frame.index}: rgb has shape {frame.rgb.shape}, expected "
                              f"{(self.intrinsics.height, self.intrinsics.width, 3)}")
+        self._frames += 1
         flow_image = self.flow.prepare(frame.rgb)
         keyframe = _BAKeyframe(frame.index, torch.from_numpy(np.ascontiguousarray(frame.rgb, dtype=np.float32)), flow_image)
         if not self.keyframes:
@@ -325,6 +339,7 @@ class DenseBATracker:
         if motion <= self.config.keyframe_flow_px:
             return None
         if not self.initialized:
+            self._largest_start_flow = max(self._largest_start_flow, float(motion))
             return self._initialize(keyframe, motion)
         if not self._add_keyframe(keyframe):
             return None
@@ -335,6 +350,11 @@ class DenseBATracker:
         first ``fixed_keyframes`` held fixed) and its packet (None if tracking never started).  It
         ends the sequence: no frame may follow."""
         if not self.initialized:
+            log.warning("tracker: no start in %d frames: the largest mean flow from the first frame was %.2f px of the "
+                        "%dx%d BA grid (a keyframe needs keyframe_flow_px %g), and %d two-view starts failed (too little "
+                        "parallax, or flow that does not determine the motion); a still camera or too short a clip?",
+                        self._frames, self._largest_start_flow, self.ba_intrinsics.width, self.ba_intrinsics.height,
+                        self.config.keyframe_flow_px, self._rejected_starts)
             return None
         if self._retired and self._global_ba_fits():
             self.keyframes = [kf for kf, _, _ in self._retired] + self.keyframes
@@ -415,6 +435,7 @@ class DenseBATracker:
             b_from_a = se3_inverse(self._known_pose(keyframe.frame_id)) @ self._known_pose(first.frame_id)
             pose = b_from_a[:3, :3].cpu().numpy(), b_from_a[:3, 3].cpu().numpy()
         if pose is None:
+            self._rejected_starts += 1
             if motion > self.config.init_max_flow_px or pair.consistent_share() < self.config.init_min_consistent:
                 self.keyframes[0] = keyframe
             return None
@@ -422,6 +443,7 @@ class DenseBATracker:
         depth = self._triangulate(pair.flow_ab, R, t)
         valid = np.isfinite(depth) & (depth > 0)
         if valid.sum() < 0.1 * depth.size:
+            self._rejected_starts += 1
             return None
         median = float(np.median(depth[valid]))
         unit = median if self.known_poses is None else 1.0  # the map's unit of length

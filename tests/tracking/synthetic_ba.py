@@ -13,9 +13,10 @@ from nerfslam.interfaces import Frame
 from nerfslam.tracking.ba_problem import Edges, project
 from nerfslam.tracking.flow import FlowConfig
 
-BUILT_FOR = {"init_estimator": "ransac", "flow": FlowConfig(finest_scale=-1)}
+BUILT_FOR = {"init_estimator": "ransac", "flow": FlowConfig(finest_scale=-1), "ba_min_width": 40}
 """The dense BA tracker settings some toy sequences here were built for (the defaults before the
-LMedS start and full-resolution flow): tests that depend on where their keyframes land use them."""
+LMedS start, full-resolution flow and the 80-wide floor of the BA grid: their 160x120 frames had a
+40x30 grid): tests that depend on where their keyframes land use them."""
 
 
 def make_problem(keyframes: int = 4, width: int = 16, height: int = 12, noise_px: float = 0.0, seed: int = 0):

@@ -268,6 +268,18 @@ def test_tracker_follows_the_camera(short_sequence, tracked):
     assert rmse < 0.02 * trajectory_length(gt)
 
 
+def test_a_still_camera_ends_without_a_start_and_says_why(short_sequence, caplog):
+    """The same image over and over never moves the flow: no keyframe, and finish() logs the
+    frame count and the largest flow seen against keyframe_flow_px."""
+    intrinsics, frames = short_sequence
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(), intrinsics=intrinsics)
+    still = frames[0].observation()
+    assert all(tracker.track(still) is None for _ in range(6))
+    with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
+        assert tracker.finish() is None
+    assert "no start in 6 frames" in caplog.text and "largest mean flow from the first frame was 0.00 px" in caplog.text
+
+
 def test_tracker_rejects_other_intrinsics(short_sequence):
     intrinsics, frames = short_sequence
     tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(), intrinsics=intrinsics.scaled(80, 60))
@@ -492,10 +504,13 @@ def test_global_ba_sends_every_keyframe_with_loop_edges_a_window_apart(short_seq
 
 
 @pytest.mark.parametrize("size, grid", [((320, 240), (80, 60)), ((640, 480), (160, 120)), ((1200, 680), (160, 90)),
-                                        ((2400, 1360), (160, 90)), ((160, 120), (40, 30))])
+                                        ((2400, 1360), (160, 90)), ((160, 120), (80, 60)),
+                                        ((100, 75), (100, 75))])
 def test_the_ba_grid_stops_growing_at_half_the_flow_resolution(size, grid):
     """The BA grid is a quarter of the image, but the image counts at most twice the flow's size
-    (320 wide at most): past 640 wide, a sharper camera costs the BA nothing more."""
+    (320 wide at most): past 640 wide, a sharper camera costs the BA nothing more.  Below 320 wide
+    the factor gives way so that the grid stays 80 wide (ba_min_width), the grid the flow
+    thresholds in BA pixels were set on, or the image's own width."""
     from nerfslam.geometry.camera import Intrinsics
     from nerfslam.tracking.dense_ba import DenseBAConfig, DenseBATracker
 
@@ -503,6 +518,14 @@ def test_the_ba_grid_stops_growing_at_half_the_flow_resolution(size, grid):
     tracker = DenseBATracker(DenseBAConfig(), Intrinsics(0.9 * width, 0.9 * width, width / 2, height / 2, width, height))
     assert (tracker.ba_intrinsics.width, tracker.ba_intrinsics.height) == grid
     assert tracker.rays.shape == (grid[0] * grid[1], 3)
+
+
+def test_the_ba_grid_floor_is_a_setting():
+    from nerfslam.geometry.camera import Intrinsics
+    from nerfslam.tracking.dense_ba import DenseBAConfig, DenseBATracker
+
+    tracker = DenseBATracker(DenseBAConfig(ba_min_width=40), Intrinsics(144.0, 144.0, 80.0, 60.0, 160, 120))
+    assert (tracker.ba_intrinsics.width, tracker.ba_intrinsics.height) == (40, 30)
 
 
 def test_a_global_ba_beyond_its_memory_budget_ends_with_the_window_ba(short_sequence, caplog):

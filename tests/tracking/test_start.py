@@ -130,18 +130,19 @@ def test_a_jump_whose_flow_passes_the_check_but_no_motion_explains_is_not_placed
     from keyframe 9 passes the forward-backward check, but placed by motion-only BA the window's
     depths explain it to 1.4 px at the median (true keyframes: 0.03-0.15 px), so it is not added,
     and the track is that of the sequence without the cut.  Without the check (the default) it
-    becomes a keyframe and the trajectory is garbage (mirrored)."""
+    becomes a keyframe and the trajectory is garbage (mirrored).  On the 40x30 BA grid the scene was
+    built on (its 160x120 frames now get an 80x60 one, where a cut frame is placed against keyframe 8)."""
     intrinsics, frames = cut_sequence()
     gt = np.stack([f.c2w for f in frames])
     with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
-        tracker, _ = track(intrinsics, frames, lost_max_residual_px=0.5)
+        tracker, _ = track(intrinsics, frames, lost_max_residual_px=0.5, ba_min_width=40)  # the grid it was built on
     ids = tracker.trajectory()[0].tolist()
     assert not any(13 <= i < 19 for i in ids) and max(ids) >= 25
     assert re.search(r"tracking lost at frame 1\d: placed against keyframe \d+, its flow is explained to", caplog.text)
     assert "tracking recovered at frame" in caplog.text
     worst_deg, ate, length = mirror_and_ate(tracker, gt)
     assert worst_deg < MIRRORED_DEG and ate < 0.03 * length
-    unchecked, _ = track(intrinsics, frames)
+    unchecked, _ = track(intrinsics, frames, ba_min_width=40)
     worst_deg, ate, length = mirror_and_ate(unchecked, gt)
     assert any(13 <= i < 19 for i in unchecked.trajectory()[0].tolist())
     assert worst_deg > MIRRORED_DEG or ate > 0.03 * length
@@ -156,7 +157,7 @@ def test_a_jump_back_along_the_path_relocalises_against_an_older_keyframe(caplog
     poses += poses[8:]
     intrinsics, frames = planes_frames(poses)
     with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
-        tracker, _ = track(intrinsics, frames, lost_max_residual_px=0.5)
+        tracker, _ = track(intrinsics, frames, lost_max_residual_px=0.5, ba_min_width=40)  # the grid it was built on
     recovered = re.search(r"tracking recovered at frame (\d+) against keyframe (\d+)", caplog.text)
     assert recovered and int(recovered.group(1)) < 40 and int(recovered.group(2)) < 25
     assert max(tracker.trajectory()[0].tolist()) > 40
