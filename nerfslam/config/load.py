@@ -172,7 +172,7 @@ def apply_overrides(
 
 
 def _find_group_file(group: str, name: str, search_dirs: list[Path]) -> Path:
-    tried = [Path(d) / group / f"{name}.yaml" for d in search_dirs]
+    tried = list(dict.fromkeys(Path(d).resolve() / group / f"{name}.yaml" for d in search_dirs))  # each folder once
     for candidate in tried:
         if candidate.is_file():
             return candidate

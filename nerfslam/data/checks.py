@@ -39,7 +39,7 @@ def check_increasing(timestamps: np.ndarray, file: Path, what: str = "line") -> 
         k = int(bad[0])
         kind = "duplicate" if steps[k] == 0 else "unsorted"
         raise DataError(
-            f"{file}: {what} {k + 1}: {kind} timestamp {timestamps[k + 1]!r} after {timestamps[k]!r}"
+            f"{file}: {what} {k + 1}: {kind} timestamp {float(timestamps[k + 1])!r} after {float(timestamps[k])!r}"
         )
 
 

@@ -178,8 +178,8 @@ class Evaluator:
             if pairs:
                 result[protocol] = self._score(mapper, protocol, pairs, result["sim3_scale"], stride)
             elif final:
-                log.warning("eval: no %s view to render (every candidate is a keyframe?); the protocol is "
-                            "missing from this run's results", protocol)
+                log.warning("eval: no %s view to render (every candidate is a keyframe or has no ground-truth pose); "
+                            "the protocol is missing from this run's results", protocol)
         return result
 
     def _score(self, mapper: Mapper, protocol: str, pairs: list[tuple[int, torch.Tensor]], scale: float | None,

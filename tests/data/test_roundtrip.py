@@ -155,6 +155,24 @@ def test_transforms_whose_names_are_not_in_capture_order_keep_the_listed_order(t
     np.testing.assert_allclose(by_name.ground_truth.poses, source.ground_truth.poses[np.argsort(names)], atol=1e-12)
 
 
+def test_transforms_file_paths_without_extension_get_png_even_with_a_dot(tiny_scene, tmp_path):
+    """instant-ngp lists ``./train/r_0`` for ``r_0.png``; a timestamp name such as
+    ``1341841873.405959`` has a dot that is not an extension, and is found the same way."""
+    import json
+
+    source = replica(tiny_scene)
+    write_transforms(tmp_path / "nerf", source, source.intrinsics)
+    names = [f"{1341841873 + k}.{405959 + k}" for k in range(len(source))]
+    _reorder(tmp_path / "nerf", list(range(len(source))), names)
+    meta = json.loads((tmp_path / "nerf" / "transforms.json").read_text())
+    for frame in meta["frames"]:
+        frame["file_path"] = frame["file_path"].removesuffix(".png")
+    (tmp_path / "nerf" / "transforms.json").write_text(json.dumps(meta))
+    back = build("dataset", TransformsConfig(name="transforms", path=str(tmp_path / "nerf")))
+    np.testing.assert_allclose(back.ground_truth.poses, source.ground_truth.poses, atol=1e-12)
+    np.testing.assert_array_equal(back[len(source) - 1].rgb, source[len(source) - 1].rgb)
+
+
 def test_transforms_frame_order_must_be_known():
     from nerfslam.config.errors import ConfigError
 
@@ -168,6 +186,9 @@ def test_name_order_compares_frame_numbers_by_value(tmp_path):
     poses = np.repeat(np.eye(4)[None], 3, axis=0)
     poses[:, 0, 3] = [10.0, 1.0, 2.0]  # frame 10, frame 1, frame 2 on a line
     assert capture_order(["f10.png", "f1.png", "f2.png"], poses, "auto", tmp_path) == [1, 2, 0]
+    # Decimals by value too: a timestamp's fraction of another length (0.5 s after 0.25 s).
+    stamps = ["rgb/0.5.png", "rgb/0.25.png", "rgb/1.0.png", "rgb/0.75.png"]
+    assert capture_order(stamps, np.repeat(np.eye(4)[None], 4, axis=0), "name", tmp_path) == [1, 0, 3, 2]
 
 
 def test_tum_without_groundtruth_reads_every_frame_with_unknown_poses(tiny_scene, tmp_path, caplog):

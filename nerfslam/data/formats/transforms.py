@@ -131,8 +131,14 @@ class TransformsDataset(Sequence):
 
 
 def _natural_key(name: str) -> list:
-    """Sort key of ``name`` that compares its digit runs by value (``frame_2`` before ``frame_10``)."""
-    return [(0, int(part), part) if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", name)]
+    """Sort key of ``name`` that compares its numbers by value: digit runs (``frame_2`` before
+    ``frame_10``) and decimals (``0.25`` before ``0.5``, a timestamp's fraction)."""
+    key = []
+    for part in re.split(r"(\d+(?:\.\d+)?)", name):
+        whole, _, fraction = part.partition(".")
+        # Fraction digits compare as strings: "25" < "5" as 0.25 < 0.5.
+        key.append((0, int(whole), fraction, part) if whole.isdigit() else (1, 0, "", part))
+    return key
 
 
 def path_length(poses: np.ndarray) -> float:
@@ -164,8 +170,12 @@ def capture_order(names: list[str], poses: np.ndarray, mode: str, path: Path) ->
 
 
 def _image_path(folder: Path, file_path: str) -> Path:
+    """The image a frame's ``file_path`` names: the file as written or, where that is not a file,
+    with ``.png`` added (instant-ngp's scenes list ``./train/r_0``; a timestamp name such as
+    ``rgb/1341841873.405959`` has a dot but no extension)."""
     path = folder / file_path
-    return path if path.suffix else path.with_suffix(".png")
+    png = path.with_name(path.name + ".png")
+    return png if not path.is_file() and png.is_file() else path
 
 
 def _intrinsics(meta: dict, path: Path, first_image: Path) -> Intrinsics:

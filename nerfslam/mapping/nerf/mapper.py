@@ -25,6 +25,7 @@ from nerfslam.config.registry import ComponentConfig, register
 from nerfslam.geometry.bounds import bounds_from_views, pad_bounds
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import KeyframePacket, Render
+from nerfslam.mapping.nerf.encoding import SH_COEFFICIENTS
 from nerfslam.mapping.nerf.field import RadianceField
 from nerfslam.mapping.nerf.keyframes import KeyframeStore
 from nerfslam.mapping.nerf.losses import DEPTH_LOSSES, depth_loss, rgb_loss
@@ -162,10 +163,21 @@ class NeRFMapperConfig(ComponentConfig):
             raise ConfigError(f"mapper.sampler: expected one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
         if self.depth_loss not in DEPTH_LOSSES:
             raise ConfigError(f"mapper.depth_loss: expected one of {', '.join(DEPTH_LOSSES)}, got {self.depth_loss!r}")
+        # The field's sizes too, so that a bad one fails as the config loads, not at the first step after tracking.
         for key in ("rays_per_batch", "samples_per_ray", "render_chunk", "occupancy_resolution", "occupancy_max_samples",
-                    "mesh_view_stride"):
+                    "mesh_view_stride", "num_levels", "features_per_level", "hidden_dim", "base_resolution"):
             if getattr(self, key) <= 0:
                 raise ConfigError(f"mapper.{key} must be positive, got {getattr(self, key)}")
+        for key in ("density_layers", "color_layers", "geo_feature_dim"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"mapper.{key} must be >= 0, got {getattr(self, key)}")
+        if self.base_resolution > self.max_resolution:
+            raise ConfigError(f"mapper.base_resolution ({self.base_resolution}) must not exceed mapper.max_resolution "
+                              f"({self.max_resolution})")
+        if not 1 <= self.log2_table_size <= 32:
+            raise ConfigError(f"mapper.log2_table_size must lie in [1, 32], got {self.log2_table_size}")
+        if self.sh_degree not in SH_COEFFICIENTS:
+            raise ConfigError(f"mapper.sh_degree: expected one of {', '.join(map(str, SH_COEFFICIENTS))}, got {self.sh_degree}")
         if not 0.0 <= self.guided_fraction <= 1.0:
             raise ConfigError(f"mapper.guided_fraction must be in [0, 1], got {self.guided_fraction}")
 

@@ -297,3 +297,18 @@ def test_the_mesh_fuses_every_stride_th_keyframe_and_the_last(room, stride, view
         torch.testing.assert_close(c2w, poses[view])
     with pytest.raises(ValueError, match="mapper.mesh_view_stride"):
         NeRFMapperConfig(mesh_view_stride=0)
+
+
+@pytest.mark.parametrize("override, key", [("mapper.sh_degree=0", "mapper.sh_degree"), ("mapper.sh_degree=6", "mapper.sh_degree"),
+                                           ("mapper.hidden_dim=0", "mapper.hidden_dim"), ("mapper.num_levels=0", "mapper.num_levels"),
+                                           ("mapper.base_resolution=4096", "mapper.base_resolution"),
+                                           ("mapper.color_layers=-1", "mapper.color_layers")])
+def test_a_bad_field_setting_fails_as_the_config_loads(override, key):
+    """Not at the mapper's first step, after the whole sequence was tracked (sh_degree 0 was a
+    KeyError there, hidden_dim 0 a oneDNN error)."""
+    from pathlib import Path
+
+    from nerfslam.config import ConfigError, load_experiment
+
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_experiment(Path(__file__).resolve().parents[3] / "conf" / "slam.yaml", [override])
