@@ -59,9 +59,9 @@ class FlowConfig:
 
     def __post_init__(self) -> None:
         if self.preset not in _PRESETS:
-            raise ValueError(f"flow.preset: unknown DIS preset {self.preset!r}; choose from {', '.join(_PRESETS)}")
+            raise ValueError(f"tracker.flow.preset: unknown DIS preset {self.preset!r}; choose from {', '.join(_PRESETS)}")
         if self.max_width < 16:
-            raise ValueError(f"flow.max_width must be at least 16, got {self.max_width}")
+            raise ValueError(f"tracker.flow.max_width must be at least 16, got {self.max_width}")
 
 
 @dataclasses.dataclass
