@@ -109,6 +109,9 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             callbacks.append(ThreadsBackAfterTracking(cfg.threads or threads_before[0]))
         if cfg.log.tensorboard and TensorBoardLogger.available():
             callbacks.append(TensorBoardLogger())
+        elif cfg.log.tensorboard:
+            log.warning("log.tensorboard: tensorboard is not installed (pip install 'nerfslam[tensorboard]'); "
+                        "this run writes no TensorBoard scalars, metrics.csv has them")
         if progress is not None:
             callbacks.append(progress)
         if cfg.log.snapshot_frames or cfg.log.snapshot_times_s or cfg.log.save_keyframes:

@@ -192,6 +192,16 @@ def test_tensorboard_events_when_installed(experiment, tmp_path):
     assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
 
 
+def test_tensorboard_asked_for_but_not_installed_is_said(experiment, tmp_path, monkeypatch):
+    from nerfslam.engine.loggers import TensorBoardLogger
+
+    monkeypatch.setattr(TensorBoardLogger, "available", staticmethod(lambda: False))
+    spec = load_experiment(experiment, ["log.tensorboard=true"]).runs[0]
+    run_dir = run(spec, tmp_path / "r")
+    assert not (run_dir / "tensorboard").exists()
+    assert "log.tensorboard: tensorboard is not installed" in (run_dir / "log.txt").read_text()
+
+
 def test_tracker_depth_metrics_rank_sigma_against_error():
     import numpy as np
 
