@@ -323,7 +323,8 @@ class Sequence:
         if image.shape[:2] != expected:
             raise DataError(
                 f"{path}: frame {k}: image is {image.shape[1]}x{image.shape[0]}, but the sequence's "
-                f"intrinsics are for {expected[1]}x{expected[0]}"
+                f"intrinsics are for {expected[1]}x{expected[0]} (with explicit dataset.fx, fy, cx, cy, give the "
+                f"files' size as dataset.image_width and dataset.image_height)"
             )
 
 
