@@ -336,10 +336,11 @@ class DenseBATracker:
             self.inv_depth = torch.ones(1, self.rays.shape[0], dtype=torch.float32, device=self.device)
             return None
         motion = np.linalg.norm(self.flow.forward(self.keyframes[-1].flow_image, flow_image), axis=-1).mean()
+        if not self.initialized:
+            self._largest_start_flow = max(self._largest_start_flow, float(motion))
         if motion <= self.config.keyframe_flow_px:
             return None
         if not self.initialized:
-            self._largest_start_flow = max(self._largest_start_flow, float(motion))
             return self._initialize(keyframe, motion)
         if not self._add_keyframe(keyframe):
             return None

@@ -280,6 +280,20 @@ def test_a_still_camera_ends_without_a_start_and_says_why(short_sequence, caplog
     assert "no start in 6 frames" in caplog.text and "largest mean flow from the first frame was 0.00 px" in caplog.text
 
 
+def test_a_clip_too_slow_for_a_keyframe_reports_its_largest_flow(short_sequence, caplog):
+    """Below keyframe_flow_px every frame is dropped, and the log gives the largest of their mean
+    flows from the first frame: how far the clip was from a keyframe."""
+    intrinsics, frames = short_sequence
+    tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(keyframe_flow_px=1e3), intrinsics=intrinsics)
+    observations = [f.observation() for f in frames[:6]]
+    assert all(tracker.track(o) is None for o in observations)
+    first = tracker.flow.prepare(observations[0].rgb)
+    flows = [np.linalg.norm(tracker.flow.forward(first, tracker.flow.prepare(o.rgb)), axis=-1).mean() for o in observations[1:]]
+    with caplog.at_level("WARNING", logger="nerfslam.tracking.dense_ba"):
+        tracker.finish()
+    assert max(flows) > 1.0 and f"was {max(flows):.2f} px" in caplog.text
+
+
 def test_tracker_rejects_other_intrinsics(short_sequence):
     intrinsics, frames = short_sequence
     tracker = build("tracker", lookup("tracker", "dense_ba").config_cls(), intrinsics=intrinsics.scaled(80, 60))
