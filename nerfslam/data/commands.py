@@ -48,7 +48,7 @@ def add_data_commands(subparsers: argparse._SubParsersAction) -> None:
     preview.add_argument("--out", type=Path, default=None, help="output folder (default: ./preview-<folder name>)")
     preview.add_argument("--frames", type=int, default=8, help="frames shown, evenly spread (default: 8)")
     preview.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                         help="dataset option, e.g. --set camera=fr1 or --set width=320 (repeatable)")
+                         help="dataset option, e.g. --set camera=fr1 or --set dataset.width=320 (repeatable)")
     preview.set_defaults(func=run_preview)
 
 
@@ -72,12 +72,14 @@ def run_synth(args: argparse.Namespace) -> int:
 
 def dataset_config(format_name: str, path: Path, options: list[str]):
     """The config of dataset ``format_name`` at ``path`` with ``key=value`` options applied (typed
-    like the field's default)."""
+    like the field's default); a key may be written as in a run's override, ``dataset.key``, which
+    is how the readers' errors name it."""
     config_cls = lookup("dataset", format_name).config_cls
     fields = {f.name: f for f in dataclasses.fields(config_cls)}
     values = {"name": format_name, "path": str(path)}
     for option in options:
         key, sep, value = option.partition("=")
+        key = key.removeprefix("dataset.")
         if not sep or key not in fields or key in ("name", "path"):
             valid = ", ".join(sorted(set(fields) - {"name", "path"}))
             raise ConfigError(f"--set {option!r}: expected KEY=VALUE with KEY one of {valid}")

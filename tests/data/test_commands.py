@@ -47,3 +47,13 @@ def test_preview_writes_contact_sheet_and_point_cloud(tiny_scene, tmp_path, caps
 def test_preview_reports_bad_input(tmp_path, capsys):
     assert run(["preview", str(tmp_path / "missing"), "--format", "replica"]) == 1
     assert "dataset folder not found" in capsys.readouterr().err
+
+
+def test_preview_options_may_be_written_as_run_overrides(tiny_scene):
+    """The readers' errors name their keys as ``dataset.key`` (a run's override); preview's ``--set``
+    takes them that way too."""
+    from nerfslam.data.commands import dataset_config
+
+    assert dataset_config("replica", tiny_scene, ["dataset.width=32", "stride=2"]) == \
+        dataset_config("replica", tiny_scene, ["width=32", "dataset.stride=2"])
+    assert dataset_config("replica", tiny_scene, ["dataset.width=32"]).width == 32
