@@ -341,7 +341,9 @@ class DenseBATracker:
         if motion <= self.config.keyframe_flow_px:
             return None
         if not self.initialized:
-            return self._initialize(keyframe, motion)
+            packet = self._initialize(keyframe, motion)
+            self._rejected_starts += not self.initialized
+            return packet
         if not self._add_keyframe(keyframe):
             return None
         return self._adjust(self.config.iterations, frame.index)
@@ -436,7 +438,6 @@ class DenseBATracker:
             b_from_a = se3_inverse(self._known_pose(keyframe.frame_id)) @ self._known_pose(first.frame_id)
             pose = b_from_a[:3, :3].cpu().numpy(), b_from_a[:3, 3].cpu().numpy()
         if pose is None:
-            self._rejected_starts += 1
             if motion > self.config.init_max_flow_px or pair.consistent_share() < self.config.init_min_consistent:
                 self.keyframes[0] = keyframe
             return None
@@ -444,7 +445,6 @@ class DenseBATracker:
         depth = self._triangulate(pair.flow_ab, R, t)
         valid = np.isfinite(depth) & (depth > 0)
         if valid.sum() < 0.1 * depth.size:
-            self._rejected_starts += 1
             return None
         median = float(np.median(depth[valid]))
         unit = median if self.known_poses is None else 1.0  # the map's unit of length

@@ -80,8 +80,9 @@ class OracleTrackerConfig(ComponentConfig):
     flow_downsample: float = 4.0
     """Flow is measured at 1/this of the image resolution, as the dense BA tracker measures it on its
     BA grid (``ba_downsample``; DROID-SLAM measures at 1/8), so both trackers keyframe alike on frames
-    up to 640 wide.  The dense tracker's grid stops growing there (twice its flow's ``max_width``):
-    on wider frames, multiply this by width / 640 for the same keyframes."""
+    320 to 640 wide.  The dense tracker's grid stops growing at 640 (twice its flow's ``max_width``)
+    and shrinking below 320 (``ba_min_width``): on wider frames multiply this by width / 640, on
+    narrower ones divide it by 320 / width, for the same keyframes."""
     window: int = 8
     """Keyframes in the active window, all sent in every packet."""
     seed: int | None = None
