@@ -72,14 +72,15 @@ def _run_locked(experiment: Experiment, runs: list[RunSpec], out: Path, jobs: in
     if todo:
         echo(f"running {len(todo)} of {len(runs)} runs of {experiment.name} into {out}")
         if launcher == "local":
-            share = shared_tracking.sharing([spec for spec, _ in todo] + _unfinished(experiment, out, but=todo))
+            share = shared_tracking.sharing([spec for spec, _ in todo] + _unfinished(experiment, out, but=todo),
+                                            recordings)
             outcomes += launch_local(todo, jobs, {spec.run_id: recordings for spec, _ in todo
                                                   if shared_tracking.group_of(spec.config) in share})
         elif launcher == "submitit":
             outcomes += launch_submitit(todo, out / "submitit", cluster)
         else:
             raise ValueError(f"--launcher {launcher!r}: unknown; use local or submitit")
-    shared_tracking.prune(recordings, shared_tracking.sharing(_unfinished(experiment, out)))
+    shared_tracking.prune(recordings, shared_tracking.sharing(_unfinished(experiment, out), recordings))
     for path in write_report(out):
         echo(f"wrote {path}")
     failed = [o for o in outcomes if not o.ok]

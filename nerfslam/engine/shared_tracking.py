@@ -70,14 +70,17 @@ def grouped(runs: list[RunSpec]) -> list[RunSpec]:
     return [spec for members in order.values() for spec in members]
 
 
-def sharing(runs: Iterable[RunSpec]) -> set[str]:
-    """The groups of at least two of ``runs`` (those worth recording)."""
+def sharing(runs: Iterable[RunSpec], recordings: Path) -> set[str]:
+    """The groups of ``runs`` worth a recording under ``recordings``: those of at least two of them,
+    and those with a recording there already, which even one run left of the group replays (a sweep
+    run one run at a time, as reproduce_paper.py does, reaches a group's last member alone)."""
     seen: dict[str, int] = {}
     for spec in runs:
         group = group_of(spec.config)
         if group is not None:
             seen[group] = seen.get(group, 0) + 1
-    return {group for group, count in seen.items() if count >= 2}
+    recorded = {path.name for path in recordings.iterdir()} if recordings.is_dir() else set()
+    return {group for group, count in seen.items() if count >= 2 or group in recorded}
 
 
 def prune(folder: Path, needed: set[str]) -> None:

@@ -90,6 +90,18 @@ def test_a_sweep_tracks_each_group_once_maps_the_same_and_leaves_no_recording(ex
     assert not (out / "tracking").exists()
 
 
+def test_a_sweep_run_one_run_at_a_time_still_tracks_each_group_once(experiment, tmp_path, tracked_frames):
+    """reproduce_paper.py runs a sweep one run per call: the group's last member, alone in its call,
+    replays the recording the first one left (it used to track again), and then nothing is left."""
+    out, runs = tmp_path / "out", load_experiment(experiment)
+    for spec in grouped(runs.runs):
+        assert all(o.ok for o in run_experiment(runs, out, [spec.run_id], jobs=0, echo=lambda *_: None))
+    assert [len(frames) for frames in tracked_frames.values()] == [12, 12]  # of 3 runs: 2 trackings
+    fast = json.loads((out / "runs" / "fast" / "results.json").read_text())
+    assert fast["tracking_replayed_from"]["run_id"] == "slow"
+    assert not (out / "tracking").exists()
+
+
 def test_a_recording_made_by_other_code_is_tracked_again_and_replaced(experiment, tmp_path, tracked_frames, monkeypatch):
     slow, _, fast = load_experiment(experiment).runs
     folder = tmp_path / "tracking"
