@@ -22,12 +22,14 @@ dataset:
 tracker:
   name: dense_ba
   ba_downsample: 4
+  ba_min_width: 80
   window: 8
   fixed_keyframes: 4
   neighbors: 2
   seeded_neighbors: 0
   fill_smoothness: 0.0
   global_ba: true
+  global_ba_max_gb: 0.0
   loop_edges: 2
   loop_min_overlap: 0.5
   keyframe_flow_px: 2.5
@@ -39,6 +41,7 @@ tracker:
   init_max_flow_px: 12.0
   init_min_consistent: 0.5
   lost_min_consistent: 0.5
+  lost_max_residual_px: 0.0
   init_estimator: lmeds
   init_top_fraction: 0.3
   init_subsets: 4
