@@ -1,22 +1,14 @@
 """experiments/flow_bias.py: the parallax error of a flow against the one the ground truth predicts."""
 
-import importlib.util
-from pathlib import Path
-
+import experiment_script
 import numpy as np
 import pytest
 
 from nerfslam.geometry.camera import Intrinsics
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "flow_bias.py"
-
-
 @pytest.fixture(scope="module")
 def flow_bias():
-    spec = importlib.util.spec_from_file_location("flow_bias", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return experiment_script.load("flow_bias")
 
 
 def _predicted_flow(depth, intrinsics, b_from_a):

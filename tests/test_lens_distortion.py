@@ -1,9 +1,6 @@
 """experiments/lens_distortion.py: a pinhole TUM folder re-imaged through a lens, and read back."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
+import experiment_script
 import numpy as np
 import pytest
 
@@ -13,7 +10,6 @@ from nerfslam.data.undistort import Distortion, Undistortion
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 PINHOLE = Intrinsics(150.0, 150.0, 79.5, 59.5, 160, 120)
 LENS = Intrinsics(140.0, 139.0, 80.5, 61.0, 160, 120)
 DISTORTION = Distortion("radtan", (0.25, -0.4, 0.002, -0.001, 0.3))
@@ -21,14 +17,7 @@ DISTORTION = Distortion("radtan", (0.25, -0.4, 0.002, -0.001, 0.3))
 
 @pytest.fixture(scope="module")
 def lens_distortion():
-    sys.path.insert(0, str(EXPERIMENTS))  # (it imports depth_calibration, as it does run from experiments/)
-    try:
-        spec = importlib.util.spec_from_file_location("lens_distortion", EXPERIMENTS / "lens_distortion.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.path.remove(str(EXPERIMENTS))
+    return experiment_script.load("lens_distortion")  # (it imports depth_calibration)
 
 
 def view(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

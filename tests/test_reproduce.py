@@ -1,26 +1,11 @@
 """experiments/reproduce_paper.py: a tiny quick reproduction of one experiment, resumed without rerunning."""
 
-import importlib.util
 import sys
-from pathlib import Path
 
+import experiment_script
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "reproduce_paper.py"
-
-
-def load_script():
-    """experiments/reproduce_paper.py as a module (registered in sys.modules only while the file runs:
-    its dataclasses look their module up then)."""
-    spec = importlib.util.spec_from_file_location("reproduce_paper", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    del sys.modules[spec.name]
-    return module
-
-
-SCRIPT_MODULE = load_script()
+SCRIPT_MODULE = experiment_script.load("reproduce_paper")
 PAPER_EXPERIMENTS = [e.name for e in SCRIPT_MODULE.EXPERIMENTS]
 
 
