@@ -64,7 +64,7 @@ def _add_run(subparsers) -> argparse.ArgumentParser:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from nerfslam.config.sweep import load_experiment
-    from nerfslam.engine.experiment import is_finished, run_experiment, select
+    from nerfslam.engine.experiment import is_finished, replaced_note, run_experiment, select
 
     experiment = load_experiment(args.config, args.overrides)
     runs = select(experiment.runs, args.variant)
@@ -72,7 +72,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.dry_run:
         print(f"experiment {experiment.name}: {len(runs)} run(s) into {out}")
         for spec in runs:
-            status = "done" if is_finished(spec, out / "runs" / spec.run_id) else "to run"
+            run_dir = out / "runs" / spec.run_id
+            status = "done" if is_finished(spec, run_dir) else "; ".join(filter(None, ["to run", replaced_note(spec, run_dir)]))
             print(f"- {spec.run_id}  [{spec.label}]  hash {spec.config_hash}  {status}")
             for key, (_, value) in sorted(spec.differences(experiment.base).items()):
                 print(f"    {key} = {value!r}")

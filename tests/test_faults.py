@@ -83,12 +83,34 @@ def test_failed_rerun_keeps_the_finished_run_with_its_error_beside_it_and_a_stal
     table = (out / "table.md").read_text()
     assert "## Stale results" in table and "`no-depth`" in table and "†" in table
     assert not list((out / "runs").glob(".*"))  # no staging folder left behind
-    # the same rerun, fixed: swapped in, and the old failure goes with the old run
+    # the same rerun, fixed: swapped in; the old run, with the old failure, is kept aside, not deleted
     fixed = load_experiment(experiment, ["dataset.fail_at=-1", "trainer.max_steps=6"])
-    assert all(o.ok for o in run_experiment(fixed, out, ["no depth"], jobs=0, echo=quiet))
+    lines = []
+    assert all(o.ok for o in run_experiment(fixed, out, ["no depth"], jobs=0, echo=lines.append))
     assert json.loads((run_dir / "results.json").read_text())["config_hash"] == fixed.runs[0].config_hash
     assert not (run_dir / run_folder.FAILED_ATTEMPT).exists()
     assert "Stale" not in (out / "table.md").read_text()
+    old_hash = json.loads(before["no-depth"])["config_hash"]
+    kept = out / "replaced" / f"no-depth-{old_hash}"
+    assert (kept / "results.json").read_text() == before["no-depth"]
+    assert (kept / run_folder.FAILED_ATTEMPT / "error.txt").is_file()
+    assert any("settings changed" in line and str(kept) in line for line in lines)
+
+
+def test_a_swap_cut_after_its_second_rename_keeps_a_replaced_run_of_other_settings(experiment, tmp_path, capsys):
+    out = tmp_path / "out"
+    run_experiment(load_experiment(experiment), out, ["no depth"], jobs=0, echo=quiet)
+    before = finished(out)["no-depth"]
+    assert main([str(experiment), "trainer.max_steps=6", "--variant", "no depth", "--out", str(out), "--dry-run"]) == 0
+    assert "to run; its settings changed since its finished run" in capsys.readouterr().out
+    changed = load_experiment(experiment, ["trainer.max_steps=6"])
+    run_experiment(changed, out, ["no depth"], jobs=0, echo=quiet)
+    run_dir = out / "runs" / "no-depth"
+    kept = out / "replaced" / f"no-depth-{json.loads(before)['config_hash']}"
+    os.replace(kept, run_folder._previous_dir(run_dir))  # as if killed before the old run was put aside
+    run_folder.recover(run_dir)
+    assert (kept / "results.json").read_text() == before
+    assert json.loads((run_dir / "results.json").read_text())["config_hash"] == changed.runs[0].config_hash
 
 
 def test_crashed_rerun_process_keeps_the_finished_run(experiment, tmp_path):

@@ -35,6 +35,15 @@ def is_finished(spec: RunSpec, run_dir: Path) -> bool:
     return run_folder.finished_hash(run_dir) == spec.config_hash
 
 
+def replaced_note(spec: RunSpec, run_dir: Path) -> str:
+    """What running ``spec`` does to a finished run of other settings in ``run_dir``, or ``""``."""
+    old = run_folder.finished_hash(run_dir)
+    if old is None or old == spec.config_hash:
+        return ""
+    return (f"its settings changed since its finished run (hash {old} -> {spec.config_hash}); that run is "
+            f"kept in {run_folder.replaced_dir(run_dir, old)} once the new one finishes")
+
+
 def _unfinished(experiment: Experiment, out: Path, but: list[tuple[RunSpec, Path]] = ()) -> list[RunSpec]:
     """The experiment's runs (all of them, not only those selected) not finished under ``out``, other
     than those in ``but``."""
@@ -68,6 +77,8 @@ def _run_locked(experiment: Experiment, runs: list[RunSpec], out: Path, jobs: in
             outcomes.append(Outcome(spec.run_id, True, "skipped"))
         else:
             todo.append((spec, run_dir))
+            if note := replaced_note(spec, run_dir):
+                echo(f"run {spec.run_id} ({spec.label}): {note}")
     recordings = out / "tracking"
     if todo:
         echo(f"running {len(todo)} of {len(runs)} runs of {experiment.name} into {out}")

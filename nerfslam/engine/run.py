@@ -144,5 +144,7 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
         handler.close()
         if failed:
             run_folder.keep_failure(final_dir, run_dir)
-    run_folder.commit(final_dir, run_dir)
+    kept = run_folder.commit(final_dir, run_dir)
+    if kept is not None:
+        log.warning("run %s: the finished run it replaces (other settings) is kept in %s", spec.run_id, kept)
     return final_dir

@@ -5,9 +5,13 @@
     runs/<run_id>/failed_attempt/   the newest attempt's folder, error.txt in it, when it failed after
                                     an earlier attempt had finished: that run stays, marked stale
     runs/.<run_id>.previous/        an older run, for the instant between the two renames of a swap
+    replaced/<run_id>-<hash>/       a finished run of other settings (config hash), which a finished
+                                    run of the new settings took the place of
 
 A swap is two renames (the old folder aside, the new one in); :func:`recover` repairs a swap that a
-kill cut between them, so a finished run is always found under its name, or under ``.previous``.
+kill cut between them, so a finished run is always found under its name, or under ``.previous``.  A
+changed setting (a new hash for the same run id) costs no finished result: the old run moves to
+``replaced/``, outside ``runs/``, so tables show the new one only.
 """
 
 from __future__ import annotations
@@ -39,13 +43,36 @@ def finished_hash(run_dir: Path) -> str | None:
     return data.get("config_hash") if isinstance(data, dict) and data.get("status", "ok") == "ok" else None
 
 
+def replaced_dir(run_dir: Path, config_hash: str) -> Path:
+    """Where a finished run of ``run_dir`` with ``config_hash`` goes when a run of other settings
+    replaces it: ``<out>/replaced/<run_id>-<hash>/``."""
+    run_dir = Path(run_dir)
+    return run_dir.parent.parent / "replaced" / f"{run_dir.name}-{config_hash}"
+
+
+def _retire(run_dir: Path, previous: Path) -> Path | None:
+    """Dispose of ``previous``, the folder a swap put aside for the new ``run_dir``: moved to
+    :func:`replaced_dir` when it holds a finished run of another config hash than ``run_dir``'s
+    (returns where), deleted otherwise (a failure, or the same settings run again)."""
+    old = finished_hash(previous)
+    if old is None or old == finished_hash(run_dir):
+        shutil.rmtree(previous, ignore_errors=True)
+        return None
+    kept = replaced_dir(run_dir, old)
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    if kept.exists():  # an earlier run of the same settings, replaced before: this one is newer
+        shutil.rmtree(kept)
+    os.replace(previous, kept)
+    return kept
+
+
 def recover(run_dir: Path) -> None:
     """Finish or undo a swap that a kill cut short, so that ``run_dir`` is whole again."""
     run_dir = Path(run_dir)
     previous = _previous_dir(run_dir)
     if previous.exists():
-        if run_dir.exists():  # the swap's second rename happened: the old run is garbage
-            shutil.rmtree(previous)
+        if run_dir.exists():  # the swap's second rename happened: the old run goes where commit sends it
+            _retire(run_dir, previous)
         else:  # killed between the renames: put the old run back
             os.replace(previous, run_dir)
 
@@ -62,14 +89,16 @@ def begin(run_dir: Path) -> Path:
     return stage
 
 
-def commit(run_dir: Path, stage: Path) -> None:
-    """Swap the finished attempt ``stage`` in as ``run_dir``; the old ``run_dir`` is deleted after."""
+def commit(run_dir: Path, stage: Path) -> Path | None:
+    """Swap the attempt ``stage`` in as ``run_dir``.  The old ``run_dir`` is deleted after, unless it
+    holds a finished run of other settings: that one moves to :func:`replaced_dir`, and its new place
+    is returned."""
     run_dir = Path(run_dir)
     previous = _previous_dir(run_dir)
     if run_dir.exists():
         os.replace(run_dir, previous)
     os.replace(stage, run_dir)
-    shutil.rmtree(previous, ignore_errors=True)
+    return _retire(run_dir, previous) if previous.exists() else None
 
 
 def keep_failure(run_dir: Path, stage: Path) -> Path:
