@@ -25,7 +25,7 @@ import cv2
 import torch
 
 from nerfslam.config.schema import PROTOCOLS
-from nerfslam.engine.launchers import die_with_parent
+from nerfslam.engine.launchers import die_with_launcher
 from nerfslam.engine.results import peak_rss_mb
 from nerfslam.engine.run import set_threads
 from nerfslam.mapping.nerf import hashgrid_fused
@@ -64,7 +64,7 @@ def in_fresh_process(fn: Callable, *args):
     """``fn(*args)`` in a new interpreter (spawned: its peak RSS starts from nothing) that dies with
     this one, so that a killed benchmark leaves nothing running to skew the next measurement."""
     context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=die_with_parent) as pool:
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=die_with_launcher) as pool:
         return pool.submit(fn, *args).result()
 
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -60,6 +61,26 @@ def wait_for(path, timeout_s=120.0):
     while not path.exists() and time.time() < deadline:
         time.sleep(0.05)
     assert path.exists(), f"{path} never appeared"
+
+
+def live_processes(session):
+    """Pids of the live (not zombie) processes of ``session`` (Linux /proc)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == session and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def wait_for_no_process(session, timeout_s=15.0):
+    deadline = time.time() + timeout_s
+    while live_processes(session) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not live_processes(session), f"processes of the killed sweep still run: {live_processes(session)}"
 
 
 def finished(out):
@@ -152,9 +173,9 @@ def test_sweep_killed_with_sigkill_resumes_and_a_killed_rerun_loses_nothing(expe
     slow = [*SLOW, f"trainer.mode={mode}"]
     process = start_sweep(experiment, *slow, "--out", out)
     wait_for(out / "runs" / "no-depth" / "results.json")
-    os.kill(process.pid, signal.SIGKILL)
+    os.kill(process.pid, signal.SIGKILL)  # the sweep alone, not its process group
     process.wait()
-    time.sleep(0.5)  # the run process dies with its parent (PR_SET_PDEATHSIG)
+    wait_for_no_process(process.pid)  # the run process dies with the sweep, and its fork server with it
     before = finished(out)
     assert "no-depth" in before and "weighted-depth" not in before
     result = nerfslam_exp(experiment, *slow, "--out", out)
@@ -168,7 +189,7 @@ def test_sweep_killed_with_sigkill_resumes_and_a_killed_rerun_loses_nothing(expe
     wait_for(out / "runs" / ".no-depth.partial" / "log.txt")
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
-    time.sleep(0.5)
+    wait_for_no_process(process.pid)
     assert finished(out) == done
     assert "**no depth**" in (out / "table.md").read_text()
     # half-written files only inside the killed attempt's staging folder, which the next one removes

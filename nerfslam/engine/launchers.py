@@ -9,12 +9,13 @@
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -38,13 +39,23 @@ class Outcome:
     message: str = ""
 
 
-def die_with_parent() -> None:
-    """Linux: this process is killed when the process that started it dies: a killed sweep leaves no
-    orphan run still writing into a folder that the resumed sweep is about to redo (and a killed
-    benchmark no child still loading the machine)."""
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+def die_with_launcher() -> None:
+    """In a process that multiprocessing started: kill this process as soon as the one that launched
+    it dies, however that one dies.  A killed sweep then leaves no orphan run still writing into a
+    folder that the resumed sweep is about to redo (and a killed benchmark no child still loading
+    the machine).  The kernel's parent-death signal cannot do it for a fork server's child: its
+    parent is the server, which lives on as long as any child does (each child holds the server's
+    alive pipe, as the launcher did); so a thread waits on multiprocessing's sentinel of the
+    launching process, which closes when that process exits."""
+    launcher = multiprocessing.parent_process()
+    if launcher is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([launcher.sentinel])
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="die-with-launcher", daemon=True).start()
 
 
 def available_cores() -> int:
@@ -75,7 +86,7 @@ def run_processes() -> multiprocessing.context.BaseContext:
 
 def _child(spec: RunSpec, run_dir: Path, index: int, count: int, threads: int, cwd: str,
            environ: dict[str, str], shared_tracking: Path | None) -> None:
-    die_with_parent()
+    die_with_launcher()
     # A fork server's child starts in the folder and environment the server started with (those of
     # this process's first launch): take the launching process's current ones, as a spawned process
     # would (relative dataset paths, a forced SIMD path).
