@@ -43,7 +43,10 @@ class RunResult:
 
     Attributes:
         run_id: folder name under ``runs/``.
-        variant: the sweep variant's label (table rows, legend entries).
+        variant: the row this run belongs to (table rows, legend entries): its sweep variant's label
+            and, for a grid over settings other than the dataset and the seed, the run's values of
+            those (see :func:`method_label`), so that only runs that differ in scene or seed share
+            a table cell.
         scene: the scene name (table columns).
         sweep_index: position of the run in the sweep; orders the methods.
         metrics: ``{section: {metric: value}}`` for the protocols the run evaluated and, when its
@@ -172,6 +175,14 @@ def _read_results(path: Path) -> dict[str, Any]:
     return data
 
 
+def method_label(variant: str, grid: dict[str, Any] | None) -> str:
+    """``variant`` followed by the run's grid values that make it another method: every grid key but
+    the seed (runs of several seeds are averaged) and ``dataset.*`` (the scene, a table's columns).
+    E.g. ``"tsdf (mapper.voxels=32)"``; the label alone without such a grid."""
+    settings = [f"{key}={value}" for key, value in (grid or {}).items() if key != "seed" and not key.startswith("dataset.")]
+    return f"{variant} ({', '.join(settings)})" if settings else variant
+
+
 def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
     metrics: dict[str, dict[str, float]] = {}
     for section, keys in SECTIONS.items():
@@ -185,7 +196,7 @@ def _run_result(run_dir: Path, data: dict[str, Any]) -> RunResult:
     failed_attempt = run_dir / FAILED_ATTEMPT / "error.txt"
     return RunResult(
         run_id=str(data["run_id"]),
-        variant=str(data["variant"]),
+        variant=method_label(str(data["variant"]), data.get("grid") if isinstance(data.get("grid"), dict) else None),
         scene=str(data["scene"]),
         sweep_index=int(data["sweep_index"]),
         metrics=metrics,

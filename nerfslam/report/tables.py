@@ -1,9 +1,10 @@
 """The paper's Table 1 (Depth L1 and PSNR per method and scene) for each protocol, the mesh metrics
 per method and scene (where runs scored their mesh), as Markdown and LaTeX, and the per-run ``table.csv``.
 
-Cells are means over the runs sharing a (variant, scene) pair, e.g. seeds. ``Avg.`` is the mean of a
-method's scene cells, shown only when the method has every scene of the table (an average over a
-different set of scenes would not be comparable). The best value of each column is bold (lowest
+Cells are means over the runs sharing a (variant, scene) pair, e.g. seeds; a grid over other
+settings makes rows of its own (:func:`~nerfslam.report.collect.method_label`). ``Avg.`` is the mean
+of a method's scene cells, shown only when the method has every scene of the table (an average over
+a different set of scenes would not be comparable). The best value of each column is bold (lowest
 L1, highest PSNR, compared at the printed precision, ties all bold) when the column has two or more
 values.
 """

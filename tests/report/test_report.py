@@ -31,7 +31,7 @@ def _protocol(psnr: float, l1: float) -> dict:
             "per_frame": {"psnr": [psnr, psnr], "ssim": [0.5, 0.5], "depth_l1_cm": [l1, l1]}}
 
 
-def _write_run(exp: Path, run_id, variant, index, scene, train, held, ate, curve_rows=None, mesh=None):
+def _write_run(exp: Path, run_id, variant, index, scene, train, held, ate, curve_rows=None, mesh=None, grid=None):
     run_dir = exp / "runs" / run_id
     run_dir.mkdir(parents=True)
     metrics = {"train_views": _protocol(*train)}
@@ -42,7 +42,7 @@ def _write_run(exp: Path, run_id, variant, index, scene, train, held, ate, curve
     if ate is not None:
         metrics["ate_rmse_cm"] = ate
     results = {
-        "run_id": run_id, "variant": variant, "sweep_index": index, "grid": {"dataset.scene": scene},
+        "run_id": run_id, "variant": variant, "sweep_index": index, "grid": {"dataset.scene": scene, **(grid or {})},
         "scene": scene, "experiment": "ablation_depth", "config_hash": "abc", "status": "ok",
         "metrics": metrics, "timing": {"tracking_s": 1.0, "mapping_s": 2.0, "wall_s": 10.0 + index},
         "peak_rss_mb": 100.0, "versions": {"torch": "2.13"},
@@ -112,6 +112,18 @@ def test_markdown_tables(experiment):
 
     assert "`no-depth__scene-lab__seed-0`: RuntimeError: CUDA out of memory" in md
     assert "## Unfinished runs" in md and "`no-depth__scene-kitchen__seed-0`" in md
+
+
+def test_a_grid_over_settings_makes_rows_and_one_over_seeds_is_averaged(tmp_path):
+    exp = tmp_path / "grid"
+    for index, (voxels, seed, l1) in enumerate([(32, 0, 10.0), (32, 1, 12.0), (96, 0, 4.0), (96, 1, 6.0)]):
+        _write_run(exp, f"tsdf__voxels-{voxels}__seed-{seed}", "tsdf", index, "diorama", (20.0, l1), None, None,
+                   grid={"mapper.voxels": voxels, "seed": seed})
+    write_report(exp)
+    train = _markdown_table((exp / "table.md").read_text(), "Train views (keyframes, refined poses)")
+    assert train[("tsdf (mapper.voxels=32)", "Depth L1")][0] == "11.00"  # its two seeds, not all four runs
+    assert train[("tsdf (mapper.voxels=96)", "Depth L1")][0] == "**5.00**"
+    assert "tsdf (mapper.voxels=96)" in (exp / "table.csv").read_text()
 
 
 def test_latex_table(experiment):
