@@ -18,4 +18,4 @@ cy: 0.0
 image_width: 1200        # size of the files, with explicit intrinsics
 image_height: 680
 distortion: null        # lens k1 k2 p1 p2 [k3 [k4 k5 k6]] (OpenCV) taken out of every frame; null or []: none
-depth_scale: 6553.5      # depth PNG units per metre, with explicit intrinsics
+depth_scale: 6553.5      # depth PNG units per metre where cam_params.json has no camera.scale (or with explicit intrinsics)

@@ -1,5 +1,5 @@
 # TUM RGB-D sequence folder (nerfslam.data.formats.tum.TUMConfig): rgb.txt, depth.txt,
-# groundtruth.txt (+ associations.txt when present); depth / 5000.
+# groundtruth.txt (+ associations.txt when present); depth / depth_scale (TUM: 5000).
 name: tum
 path: ""                # e.g. data/rgbd_dataset_freiburg3_teddy
 camera: auto            # auto (from the folder name), fr1, fr2, fr3, ros
@@ -20,3 +20,4 @@ image_height: 480
 distortion: null        # lens k1 k2 p1 p2 [k3 [k4 k5 k6]] (OpenCV) taken out of every frame; null: the camera
                         # preset's (fr1, fr2: TUM's published ones; fr3, ros: none); []: none
 fps: 30.0
+depth_scale: 5000.0     # depth PNG units per metre: TUM's 5000; 1000 for millimetre PNGs

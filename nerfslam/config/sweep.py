@@ -93,7 +93,8 @@ _HASHED_UNLESS = {"tracker.seeded_neighbors": 0, "tracker.fill_smoothness": 0.0,
                   "tracker.loop_edges": 2, "tracker.loop_min_overlap": 0.5, "tracker.global_ba_max_gb": 0.0,
                   "tracker.lost_min_consistent": 0.5, "tracker.lost_max_residual_px": 0.0,
                   "tracker.init_estimator": "ransac", "tracker.ba_min_width": 80,
-                  "mapper.mesh_view_stride": 1, "eval.schedule_pixel_stride": 1, "dataset.distortion": None}
+                  "mapper.mesh_view_stride": 1, "eval.schedule_pixel_stride": 1, "dataset.distortion": None,
+                  "dataset.depth_scale": 5000.0}
 """Keys added after runs were finished with hashes that lack them, and the value that computes what
 those runs computed: a key at that value is left out of the hash, so that the finished runs still
 match and are skipped, and any other value makes a new run.  (``lost_min_consistent`` at 0.5 computes

@@ -119,6 +119,8 @@ class FrameFiles:
         timestamps: ``(M,)`` seconds.
         poses: ``(M, 4, 4)`` camera-to-world, OpenCV axes; NaN where unknown.
         depth_scale: depth PNG units per metre.
+        depth_scale_from: what set ``depth_scale``, for messages (the key or file that the user
+            would change).
     """
 
     rgb: list[Path]
@@ -126,6 +128,13 @@ class FrameFiles:
     timestamps: np.ndarray
     poses: np.ndarray
     depth_scale: float = 1000.0
+    depth_scale_from: str = "the format's default"
+
+
+PLAUSIBLE_MEDIAN_DEPTH_M = (0.01, 1000.0)
+"""A frame's median valid depth outside this range (metres) is taken for a wrong depth scale: no
+RGB-D camera or renderer gives a median nearer than 1 cm or farther than 1 km, while a unit mistaken
+(millimetres for metres, a scale inverted) moves it by 10^3 or more."""
 
 
 class GroundTruth:
@@ -246,6 +255,30 @@ class Sequence:
         self.ground_truth = GroundTruth(
             files.poses[self.native_indices].astype(np.float64), self._depth, self.intrinsics, mesh_path, novel_views
         )
+        self._check_depth_scale()
+
+    def _check_depth_scale(self) -> None:
+        """Read the first selected frame's depth, log its median and the scale that made it, and
+        raise :class:`DataError` naming that scale's key when the median is implausible (see
+        :data:`PLAUSIBLE_MEDIAN_DEPTH_M`): a wrong unit must not run to a table of kilometres."""
+        files = self._files
+        first = next((int(k) for k in self.native_indices if files.depth is not None and files.depth[k] is not None), None)
+        if first is None:
+            return
+        try:
+            depth = read_depth(files.depth[first], files.depth_scale, first)
+        except DataError:  # a broken file: reading that frame reports it, naming it
+            return
+        valid = depth[depth > 0]
+        if valid.size == 0:
+            return
+        median = float(np.median(valid))
+        scale = f"{files.depth_scale:g} PNG units per metre, from {files.depth_scale_from}"
+        low, high = PLAUSIBLE_MEDIAN_DEPTH_M
+        if not low <= median <= high:
+            raise DataError(f"{files.depth[first]}: frame {first}: median depth {median:.4g} m with {scale}: the "
+                            f"depth scale is wrong (a median outside {low:g}-{high:g} m)")
+        log.info("%s: depth read at %s (frame %d: median %.2f m)", self.source, scale, first, median)
 
     def __len__(self) -> int:
         return int(self.native_indices.size)

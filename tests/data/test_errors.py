@@ -225,3 +225,43 @@ def test_replica_root_and_scene_name_the_scene_folder(tiny_scene):
         build("dataset", ReplicaConfig(name="replica", root=str(tiny_scene.parent), scene="room9"))
     with pytest.raises(DataError, match="dataset.scene is empty"):
         build("dataset", ReplicaConfig(name="replica", root=str(tiny_scene.parent)))
+
+
+# --- depth units -----------------------------------------------------------------------------------
+
+def test_millimetre_tum_depth_reads_in_metres_with_its_scale_and_the_log_names_the_scale(tiny_scene, tmp_path, caplog):
+    source = replica(tiny_scene)
+    write_tum(tmp_path / "tum", source, depth_scale=1000.0)  # as many RealSense / Kinect recorders write
+    with caplog.at_level(logging.INFO):
+        sequence = tum(tmp_path / "tum", depth_scale=1000.0)
+    assert np.abs(sequence.ground_truth.depth(0) - source.ground_truth.depth(0)).max() < 1e-3
+    assert "1000 PNG units per metre, from dataset.depth_scale" in caplog.text
+    assert np.allclose(tum(tmp_path / "tum").ground_truth.depth(0), sequence.ground_truth.depth(0) / 5, atol=1e-3)
+    with pytest.raises(ConfigError, match="dataset.depth_scale must be positive"):
+        TUMConfig(name="tum", path=str(tmp_path / "tum"), depth_scale=0.0)
+
+
+def test_an_inverted_transforms_depth_scale_stops_the_run_naming_the_key(transforms_copy):
+    meta = json.loads((transforms_copy / "transforms.json").read_text())
+    del meta["integer_depth_scale"]  # so that dataset.depth_scale applies
+    (transforms_copy / "transforms.json").write_text(json.dumps(meta))
+    config = dict(name="transforms", path=str(transforms_copy))
+    # 5000 PNG units per metre, TUM's way of saying it, where the key means metres per unit
+    with pytest.raises(DataError, match=r"frame 0: median depth .* m with 0.0002 PNG units per metre, from "
+                                        r"dataset.depth_scale \(metres per PNG unit; 0: millimetres\): the depth scale is wrong"):
+        build("dataset", TransformsConfig(**config, depth_scale=5000.0))
+    assert build("dataset", TransformsConfig(**config, depth_scale=1.0 / 6553.5)).ground_truth.depth(0).max() > 0
+
+
+def test_replica_depth_scale_applies_where_cam_params_has_none_and_a_disagreeing_one_is_an_error(scene_copy):
+    params = scene_copy / "cam_params.json"
+    camera = json.loads(params.read_text())
+    expected = replica(scene_copy).ground_truth.depth(0)
+    assert camera["camera"]["scale"] == 6553.5
+    with pytest.raises(DataError, match=r"cam_params.json: camera.scale is 6553.5 but dataset.depth_scale is 1000"):
+        replica(scene_copy, depth_scale=1000.0)
+    del camera["camera"]["scale"]
+    for path in (params, scene_copy / "novel" / "cam_params.json"):  # the novel views' own copy too
+        path.write_text(json.dumps(camera))
+    assert np.allclose(replica(scene_copy, depth_scale=1000.0).ground_truth.depth(0), expected * 6.5535, atol=1e-3)
+    assert np.allclose(replica(scene_copy).ground_truth.depth(0), expected)  # Replica's own scale, said in the log

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import re
 from collections.abc import Iterable
 from pathlib import Path
@@ -30,6 +31,8 @@ from nerfslam.data.images import write_depth, write_rgb
 from nerfslam.data.sequence import FrameFiles, PinholeDatasetConfig, Sequence
 from nerfslam.geometry.camera import Intrinsics
 from nerfslam.interfaces import Frame
+
+log = logging.getLogger(__name__)
 
 REPLICA_CAMERA = {"w": 1200, "h": 680, "fx": 600.0, "fy": 600.0, "cx": 599.5, "cy": 339.5, "scale": 6553.5}
 """The camera of iMAP's Replica renders (``dataset.camera: replica_default``)."""
@@ -51,7 +54,9 @@ class ReplicaConfig(PinholeDatasetConfig):
     image_height: int = REPLICA_CAMERA["h"]
     """Height of the files (with explicit intrinsics)."""
     depth_scale: float = REPLICA_CAMERA["scale"]
-    """Depth PNG units per metre (with explicit intrinsics; cam_params.json carries its own)."""
+    """Depth PNG units per metre.  A cam_params.json's ``camera.scale`` stands where this is left at
+    Replica's 6553.5; another value here applies where the file has none, and one that disagrees
+    with the file's is an error."""
 
     fps: float = 30.0
     """Frame rate the renders stand for (the layout has no timestamps): timestamp = index / fps."""
@@ -79,13 +84,13 @@ class ReplicaDataset(Sequence):
         if not root.is_dir() or not (config.path or config.root):
             key = "dataset.root / dataset.scene" if config.root else "dataset.path"
             raise DataError(f"{root}: dataset folder not found ({key})")
-        intrinsics, scale = replica_camera(config, root)
+        intrinsics, scale, scale_from = replica_camera(config, root)
         rgb, depth = _list_frames(root)
         poses = read_replica_trajectory(root / "traj.txt")
         if len(poses) != len(rgb):
             raise DataError(f"{root / 'traj.txt'}: {len(poses)} poses for {len(rgb)} frames in {root / 'results'}")
         mesh = next((p for p in (root / "mesh.ply", root.parent / f"{root.name}_mesh.ply") if p.is_file()), None)
-        files = FrameFiles(rgb, depth, np.arange(len(rgb)) / config.fps, poses, scale)
+        files = FrameFiles(rgb, depth, np.arange(len(rgb)) / config.fps, poses, scale, scale_from)
         novel = None
         if (root / NOVEL_FOLDER / "traj.txt").is_file():  # all of them, at the sequence's resolution
             novel = ReplicaDataset(dataclasses.replace(config, path=str(root / NOVEL_FOLDER), root="", scene="",
@@ -94,35 +99,46 @@ class ReplicaDataset(Sequence):
                          fps=config.fps, mesh_path=mesh, novel_views=novel, distortion=config.distortion_or(None))
 
 
-def replica_camera(config: ReplicaConfig, root: Path) -> tuple[Intrinsics, float]:
-    """Intrinsics and depth scale (PNG units per metre): explicit ones from the config, else Replica's
-    own camera when ``camera: replica_default``, else ``cam_params.json`` in ``root`` or its parent.
+def replica_camera(config: ReplicaConfig, root: Path) -> tuple[Intrinsics, float, str]:
+    """Intrinsics, depth scale (PNG units per metre) and what set the scale: explicit intrinsics
+    from the config, else Replica's own camera when ``camera: replica_default``, else
+    ``cam_params.json`` in ``root`` or its parent (its ``camera.scale``, see ``dataset.depth_scale``).
 
     Raises:
-        DataError: no explicit intrinsics, ``camera: cam_params`` and no cam_params.json.
+        DataError: no explicit intrinsics, ``camera: cam_params`` and no cam_params.json; a
+            ``camera.scale`` that disagrees with a ``dataset.depth_scale`` set to another value.
     """
+    if not config.depth_scale > 0:
+        raise ConfigError(f"dataset.depth_scale must be positive (PNG units per metre), got {config.depth_scale}")
     explicit = config.explicit_intrinsics()
     if explicit is not None:
-        if not config.depth_scale > 0:
-            raise ConfigError(f"dataset.depth_scale must be positive, got {config.depth_scale}")
-        return explicit, config.depth_scale
+        return explicit, config.depth_scale, "dataset.depth_scale"
     if config.camera == "replica_default":
         camera = REPLICA_CAMERA
-        return Intrinsics(camera["fx"], camera["fy"], camera["cx"], camera["cy"], camera["w"], camera["h"]), camera["scale"]
+        return (Intrinsics(camera["fx"], camera["fy"], camera["cx"], camera["cy"], camera["w"], camera["h"]),
+                config.depth_scale, "dataset.depth_scale")
     for path in (root / "cam_params.json", root.parent / "cam_params.json"):
         if path.is_file():
-            return read_cam_params(path)
+            log.info("%s: camera from %s", root, path)
+            intrinsics, scale = read_cam_params(path)
+            if scale is None:
+                return intrinsics, config.depth_scale, f"dataset.depth_scale ({path} has no camera.scale)"
+            if config.depth_scale not in (scale, REPLICA_CAMERA["scale"]):
+                raise DataError(f"{path}: camera.scale is {scale:g} but dataset.depth_scale is {config.depth_scale:g} "
+                                f"(PNG units per metre); leave dataset.depth_scale unset or correct the file")
+            return intrinsics, scale, f"{path} camera.scale"
     raise DataError(f"{root}: no cam_params.json here or in {root.parent}; give the intrinsics (dataset.fx, fy, "
                     f"cx, cy, image_width, image_height, depth_scale) or set dataset.camera=replica_default for "
                     f"iMAP's Replica camera")
 
 
-def read_cam_params(path: Path) -> tuple[Intrinsics, float]:
-    """Intrinsics and depth scale from the ``cam_params.json`` at ``path``."""
+def read_cam_params(path: Path) -> tuple[Intrinsics, float | None]:
+    """Intrinsics and depth scale (None where the file has no ``camera.scale``) from the
+    ``cam_params.json`` at ``path``."""
     try:
         camera = json.loads(path.read_text())["camera"]
         values = {key: float(camera[key]) for key in ("w", "h", "fx", "fy", "cx", "cy")}
-        scale = float(camera.get("scale", REPLICA_CAMERA["scale"]))
+        scale = float(camera["scale"]) if "scale" in camera else None
         intrinsics = Intrinsics(values["fx"], values["fy"], values["cx"], values["cy"], int(values["w"]), int(values["h"]))
     except json.JSONDecodeError as err:
         raise DataError(f"{path}: not valid JSON ({err})") from err
@@ -130,7 +146,7 @@ def read_cam_params(path: Path) -> tuple[Intrinsics, float]:
         raise DataError(f"{path}: missing key camera.{err.args[0]}") from err
     except (TypeError, ValueError) as err:
         raise DataError(f"{path}: bad camera parameters ({err})") from err
-    if not scale > 0:
+    if scale is not None and not scale > 0:
         raise DataError(f"{path}: camera.scale must be positive, got {scale}")
     return intrinsics, scale
 

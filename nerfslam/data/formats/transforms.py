@@ -119,12 +119,14 @@ class TransformsDataset(Sequence):
         intrinsics = _intrinsics(camera, path, rgb[0])
         if "integer_depth_scale" in meta:
             metres_per_unit = float(meta["integer_depth_scale"])
+            scale_from = f"{path} integer_depth_scale (metres per PNG unit)"
         else:
             metres_per_unit = config.depth_scale or 0.001
+            scale_from = "dataset.depth_scale (metres per PNG unit; 0: millimetres)"
         if not metres_per_unit > 0:
             raise DataError(f"{path}: integer_depth_scale must be positive, got {metres_per_unit}")
         files = FrameFiles(rgb, depth if any(d is not None for d in depth) else None,
-                           np.arange(len(rgb)) / config.fps, np.stack(poses), 1.0 / metres_per_unit)
+                           np.arange(len(rgb)) / config.fps, np.stack(poses), 1.0 / metres_per_unit, scale_from)
         name = path.parent.name if path.name == "transforms.json" else path.stem
         super().__init__(config, name=name, source=path, files=files, intrinsics=intrinsics, fps=config.fps,
                          distortion=_distortion(camera, path))

@@ -74,6 +74,14 @@ class TUMConfig(PinholeDatasetConfig):
     how many) or raise an error naming the first."""
     fps: float = 30.0
     """Nominal frame rate."""
+    depth_scale: float = TUM_DEPTH_SCALE
+    """Depth PNG units per metre: TUM's own 5000; 1000 for the millimetre PNGs that many RealSense
+    and Kinect recorders write in TUM's layout."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.depth_scale > 0:
+            raise ConfigError(f"dataset.depth_scale must be positive (PNG units per metre), got {self.depth_scale}")
 
 
 @register("dataset", "tum", TUMConfig)
@@ -105,7 +113,7 @@ class TUMDataset(Sequence):
                         len(rgb), config.pose_tolerance)
             keep = np.setdiff1d(np.arange(len(rgb)), missing)
             rgb, depth, rgb_ts, poses = [rgb[k] for k in keep], [depth[k] for k in keep], rgb_ts[keep], poses[keep]
-        files = FrameFiles(rgb, depth, rgb_ts, poses, TUM_DEPTH_SCALE)
+        files = FrameFiles(rgb, depth, rgb_ts, poses, config.depth_scale, "dataset.depth_scale (PNG units per metre)")
         name = root.name.removeprefix("rgbd_dataset_")
         super().__init__(config, name=name, source=root, files=files, intrinsics=intrinsics, fps=config.fps,
                          distortion=distortion)
