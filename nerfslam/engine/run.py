@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import random
+import sys
 import time
 import traceback
 from pathlib import Path
@@ -64,12 +65,31 @@ class ThreadsBackAfterTracking(Callback):
         torch.set_num_threads(self.threads)
 
 
-def _attach_log(run_dir: Path) -> logging.Handler:
-    handler = logging.FileHandler(run_dir / "log.txt")
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    log.addHandler(handler)
+class _OneLine(logging.Formatter):
+    """A record's message alone, its traceback left to log.txt and error.txt."""
+
+    def formatException(self, ei) -> str:  # noqa: N802 (logging's name)
+        return ""
+
+    def format(self, record: logging.LogRecord) -> str:
+        record = logging.makeLogRecord({**record.__dict__, "exc_info": None, "exc_text": None, "stack_info": None})
+        return super().format(record)
+
+
+def _attach_logs(run_dir: Path, run_id: str) -> list[logging.Handler]:
+    """The run's log.txt (everything), and its warnings and errors on stderr too, one line each, so
+    that a frame skipped or a fallback taken is seen where the sweep runs (over a live progress
+    line, cleared first), not only in log.txt."""
+    file = logging.FileHandler(run_dir / "log.txt")
+    file.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    console = logging.StreamHandler(sys.stderr)
+    console.setLevel(logging.WARNING)
+    clear = "\r\x1b[K" if sys.stderr.isatty() else ""
+    console.setFormatter(_OneLine(f"{clear}run {run_id}: %(levelname)s %(message)s"))
+    for handler in (file, console):
+        log.addHandler(handler)
     log.setLevel(logging.DEBUG)
-    return handler
+    return [file, console]
 
 
 def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
@@ -85,7 +105,7 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
     """
     final_dir = Path(run_dir)
     run_dir = run_folder.begin(final_dir)
-    handler = _attach_log(run_dir)
+    handlers = _attach_logs(run_dir, spec.run_id)
     wall_start = time.perf_counter()
     threads_before = torch.get_num_threads(), cv2.getNumThreads()  # restored at the end, for the next run in this process
     failed = False
@@ -140,8 +160,9 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
     finally:
         torch.set_num_threads(threads_before[0])
         cv2.setNumThreads(threads_before[1])
-        log.removeHandler(handler)
-        handler.close()
+        for handler in handlers:
+            log.removeHandler(handler)
+            handler.close()
         if failed:
             run_folder.keep_failure(final_dir, run_dir)
     kept = run_folder.commit(final_dir, run_dir)

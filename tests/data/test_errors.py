@@ -265,3 +265,12 @@ def test_replica_depth_scale_applies_where_cam_params_has_none_and_a_disagreeing
         path.write_text(json.dumps(camera))
     assert np.allclose(replica(scene_copy, depth_scale=1000.0).ground_truth.depth(0), expected * 6.5535, atol=1e-3)
     assert np.allclose(replica(scene_copy).ground_truth.depth(0), expected)  # Replica's own scale, said in the log
+
+
+def test_ground_truth_on_another_clock_is_an_error_naming_both_spans(tum_copy):
+    rows = [line.split() for line in (tum_copy / "groundtruth.txt").read_text().splitlines() if not line.startswith("#")]
+    shifted = [" ".join([f"{float(row[0]) + 1000:.6f}", *row[1:]]) for row in rows]
+    (tum_copy / "groundtruth.txt").write_text("\n".join(shifted) + "\n")
+    with pytest.raises(DataError, match=r"groundtruth.txt: no frame has a ground-truth pose within 0.02 s "
+                                        r"\(dataset.pose_tolerance\): its stamps run 10\d\d\.\d+-.* s, the frames' 0\.000-"):
+        tum(tum_copy)

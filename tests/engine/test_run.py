@@ -307,3 +307,26 @@ def test_errors_by_depth_find_a_background_left_too_near():
     assert farthest["median_error_cm"] == pytest.approx(50 * np.median(gt[gt >= groups[-1]["gt_m"][0]]), rel=0.01)
     assert near["median_sigma_cm"] == pytest.approx(2.0)
     assert errors_by_depth({0: (np.zeros_like(gt), np.full_like(gt, np.inf))}, truth, 1.0) == []
+
+
+def test_a_runs_warnings_reach_stderr_one_line_each_and_log_txt_in_full(tmp_path, capsys):
+    from nerfslam.engine.run import _attach_logs, log
+
+    handlers = _attach_logs(tmp_path, "my-run")
+    try:
+        log.info("only in the file")
+        log.warning("skipping 3 of 9 frames")
+        try:
+            raise ValueError("inner detail")
+        except ValueError:
+            log.exception("mesh export failed")
+    finally:
+        for handler in handlers:
+            log.removeHandler(handler)
+            handler.close()
+    log.warning("after the run")
+    err = capsys.readouterr().err
+    assert "run my-run: WARNING skipping 3 of 9 frames" in err and "run my-run: ERROR mesh export failed" in err
+    assert "only in the file" not in err and "Traceback" not in err and "run my-run: WARNING after the run" not in err
+    text = (tmp_path / "log.txt").read_text()
+    assert "only in the file" in text and "skipping 3 of 9 frames" in text and "ValueError: inner detail" in text

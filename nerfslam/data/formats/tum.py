@@ -98,6 +98,11 @@ class TUMDataset(Sequence):
             gt_ts, gt_poses = read_tum_trajectory(root / "groundtruth.txt")
             poses = interpolate_poses(gt_ts, gt_poses, rgb_ts, config.pose_tolerance)
             missing = np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))
+            if missing.size == len(rgb):  # another clock, or another sequence's file
+                span = f"run {gt_ts[0]:.3f}-{gt_ts[-1]:.3f} s" if len(gt_ts) else "are none"
+                raise DataError(f"{root / 'groundtruth.txt'}: no frame has a ground-truth pose within "
+                                f"{config.pose_tolerance} s (dataset.pose_tolerance): its stamps {span}, the "
+                                f"frames' {rgb_ts[0]:.3f}-{rgb_ts[-1]:.3f} s")
         else:
             log.warning("%s: no groundtruth.txt: the frames have no ground-truth poses, so ATE, held-out views "
                         "and depth metrics (which need the map's scale) are left out", root)
