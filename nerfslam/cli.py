@@ -121,6 +121,25 @@ def _run_folder(text: str) -> Path:
     return path
 
 
+def _output_file(text: str) -> Path:
+    """A file to write: not a folder, in a folder that exists (checked before any work is done)."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: is a folder; give the file to write, e.g. {path / 'mesh.ply'}")
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: its folder {path.parent} does not exist")
+    return path
+
+
+def _output_folder(text: str) -> Path:
+    """A folder to write into (made if missing): not a file, nor under one."""
+    path = Path(text)
+    blocking = next((p for p in (path, *path.parents) if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise argparse.ArgumentTypeError(f"{path}: {blocking} is a file, not a folder")
+    return path
+
+
 def _add_export(subparsers) -> None:
     p = subparsers.add_parser(
         "export", help="write a finished run's map as a coloured mesh (PLY) in the world frame",
@@ -132,7 +151,7 @@ def _add_export(subparsers) -> None:
     p.add_argument("run_dir", type=_run_folder, metavar="RUN_DIR", help="a finished run's folder")
     p.add_argument("--resolution", type=_positive_int, default=256,
                    help="voxels along the scene box's longest side for a NeRF (default 256)")
-    p.add_argument("--out", type=Path, help="the PLY to write (default RUN_DIR/mesh_world.ply)")
+    p.add_argument("--out", type=_output_file, help="the PLY to write (default RUN_DIR/mesh_world.ply)")
     p.set_defaults(func=_cmd_export)
 
 
@@ -152,7 +171,7 @@ def _add_show(subparsers) -> None:
     )
     p.add_argument("run_dir", type=_run_folder, metavar="RUN_DIR", help="a finished run's folder")
     p.add_argument("--resolution", type=_positive_int, help="re-export the mesh at this resolution first")
-    p.add_argument("--out", type=Path, help="folder for view.html and view.png (default RUN_DIR)")
+    p.add_argument("--out", type=_output_folder, help="folder for view.html and view.png (default RUN_DIR)")
     p.set_defaults(func=_cmd_show)
 
 

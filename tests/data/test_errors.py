@@ -274,3 +274,13 @@ def test_ground_truth_on_another_clock_is_an_error_naming_both_spans(tum_copy):
     with pytest.raises(DataError, match=r"groundtruth.txt: no frame has a ground-truth pose within 0.02 s "
                                         r"\(dataset.pose_tolerance\): its stamps run 10\d\d\.\d+-.* s, the frames' 0\.000-"):
         tum(tum_copy)
+
+
+def test_an_associations_file_left_from_before_rgb_txt_was_edited_is_used_with_a_warning(tum_copy, caplog):
+    rgb = (tum_copy / "rgb.txt").read_text().splitlines()
+    (tum_copy / "rgb.txt").write_text("\n".join(line for line in rgb if line.startswith("#")) + "\n"
+                                      + "\n".join([line for line in rgb if not line.startswith("#")][3:]) + "\n")
+    with caplog.at_level(logging.INFO):
+        sequence = tum(tum_copy)
+    assert "not in rgb.txt" in caplog.text and "3 of them" in caplog.text and "associations.txt is used" in caplog.text
+    assert len(sequence) == len([line for line in rgb if not line.startswith("#")])  # as associations.txt lists them

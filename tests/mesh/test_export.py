@@ -101,6 +101,20 @@ def test_export_errors_name_the_folder(sweep, tmp_path, capsys):
     assert "log.save_mapper" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command, out, message", [
+    ("export", "a_folder", "is a folder; give the file to write"),
+    ("export", "missing/mesh.ply", "missing does not exist"),
+    ("show", "a_file/view", "a_file is a file, not a folder"),
+])
+def test_an_unusable_out_is_refused_before_any_work_naming_it(sweep, tmp_path, capsys, command, out, message):
+    (tmp_path / "a_folder").mkdir()
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(SystemExit) as exit_:
+        main([command, str(sweep / "runs" / "tsdf-fusion"), "--out", str(tmp_path / out)])
+    assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert not list(tmp_path.glob("**/*.tmp"))
+
+
 def _png_has_content(image: np.ndarray) -> bool:
     """Not one flat colour: a good share of the pixels differ from the background (the corner's)."""
     differs = np.abs(image.astype(int) - image[0, 0].astype(int)).sum(axis=-1) > 30

@@ -168,10 +168,24 @@ def _read_list(path: Path, columns: int) -> tuple[np.ndarray, list[list[str]]]:
 
 
 def _associate(root: Path, tolerance: float) -> tuple[np.ndarray, list[Path], list[Path]]:
-    """Paired RGB timestamps ``(N,)``, RGB paths and depth paths."""
+    """Paired RGB timestamps ``(N,)``, RGB paths and depth paths: from associations.txt when there
+    is one (saying so, and warning where it disagrees with rgb.txt or pairs beyond ``tolerance``:
+    a file left from before rgb.txt was edited), else rgb.txt and depth.txt paired within ``tolerance``."""
     associations = root / "associations.txt"
     if associations.is_file():
         stamps, rows = _read_list(associations, 4)
+        log.info("%s: frames paired as associations.txt lists them (%d pairs)", root, len(rows))
+        far = sum(abs(float(r[2]) - float(r[0])) > tolerance for r in rows)
+        if far:
+            log.warning("%s: %d of %d pairs are more than %g s apart (dataset.associate_tolerance); used as listed",
+                        associations, far, len(rows), tolerance)
+        if (root / "rgb.txt").is_file():
+            listed = {r[1] for r in _read_list(root / "rgb.txt", 2)[1]}
+            unlisted = sum(r[1] not in listed for r in rows)
+            if unlisted:
+                log.warning("%s pairs %d frames, %d of them not in rgb.txt (which lists %d): associations.txt is "
+                            "used; delete it to pair rgb.txt and depth.txt instead", associations, len(rows),
+                            unlisted, len(listed))
         return stamps, [root / r[1] for r in rows], [root / r[3] for r in rows]
     rgb_ts, rgb_rows = _read_list(root / "rgb.txt", 2)
     depth_ts, depth_rows = _read_list(root / "depth.txt", 2)
