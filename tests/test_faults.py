@@ -3,6 +3,7 @@ command lines. After each, what is on disk is checked: nothing that had finished
 
 import errno
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -116,6 +117,8 @@ def test_failed_rerun_keeps_the_finished_run_with_its_error_beside_it_and_a_stal
     assert (kept / "results.json").read_text() == before["no-depth"]
     assert (kept / run_folder.FAILED_ATTEMPT / "error.txt").is_file()
     assert any("settings changed" in line and str(kept) in line for line in lines)
+    assert f"moves to {kept}" in (run_dir / "log.txt").read_text()
+    assert not logging.getLogger("nerfslam").handlers  # the run's log.txt and console handlers are gone
 
 
 def test_a_swap_cut_after_its_second_rename_keeps_a_replaced_run_of_other_settings(experiment, tmp_path, capsys):

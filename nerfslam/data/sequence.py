@@ -273,11 +273,13 @@ class Sequence:
         if valid.size == 0:
             return
         median = float(np.median(valid))
-        scale = f"{files.depth_scale:g} PNG units per metre, from {files.depth_scale_from}"
+        npy = files.depth[first].suffix == ".npy"  # metres as floats: no scale applies
+        scale = "metres (.npy files)" if npy else f"{files.depth_scale:g} PNG units per metre, from {files.depth_scale_from}"
         low, high = PLAUSIBLE_MEDIAN_DEPTH_M
         if not low <= median <= high:
-            raise DataError(f"{files.depth[first]}: frame {first}: median depth {median:.4g} m with {scale}: the "
-                            f"depth scale is wrong (a median outside {low:g}-{high:g} m)")
+            fix = "the files are not in metres" if npy else "the depth scale is wrong"
+            raise DataError(f"{files.depth[first]}: frame {first}: median depth {median:.4g} m with {scale}: {fix} "
+                            f"(a median outside {low:g}-{high:g} m)")
         log.info("%s: depth read at %s (frame %d: median %.2f m)", self.source, scale, first, median)
 
     def __len__(self) -> int:

@@ -41,7 +41,8 @@ def replaced_note(spec: RunSpec, run_dir: Path) -> str:
     if old is None or old == spec.config_hash:
         return ""
     return (f"its settings changed since its finished run (hash {old} -> {spec.config_hash}); that run is "
-            f"kept in {run_folder.replaced_dir(run_dir, old)} once the new one finishes")
+            f"kept in {run_folder.replaced_dir(run_dir, old)} once the new one finishes (replacing one of "
+            f"the same settings kept there before)")
 
 
 def _unfinished(experiment: Experiment, out: Path, but: list[tuple[RunSpec, Path]] = ()) -> list[RunSpec]:

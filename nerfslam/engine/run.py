@@ -149,6 +149,10 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             raise RuntimeError(f"the final evaluation failed:\n{state.final_evaluation_error}\n"
                                f"{state.final_metrics['evaluation_error']}; results.json written with status partial")
         log.info("results written to %s", final_dir / "results.json")
+        replaced = run_folder.finished_hash(final_dir)
+        if replaced not in (None, spec.config_hash):
+            log.warning("run %s: the finished run it replaces (config hash %s, other settings) moves to %s",
+                        spec.run_id, replaced, run_folder.replaced_dir(final_dir, replaced))
     except KeyboardInterrupt:
         log.warning("run %s interrupted", spec.run_id)
         raise
@@ -165,7 +169,5 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             handler.close()
         if failed:
             run_folder.keep_failure(final_dir, run_dir)
-    kept = run_folder.commit(final_dir, run_dir)
-    if kept is not None:
-        log.warning("run %s: the finished run it replaces (other settings) is kept in %s", spec.run_id, kept)
+    run_folder.commit(final_dir, run_dir)
     return final_dir

@@ -50,20 +50,19 @@ def replaced_dir(run_dir: Path, config_hash: str) -> Path:
     return run_dir.parent.parent / "replaced" / f"{run_dir.name}-{config_hash}"
 
 
-def _retire(run_dir: Path, previous: Path) -> Path | None:
+def _retire(run_dir: Path, previous: Path) -> None:
     """Dispose of ``previous``, the folder a swap put aside for the new ``run_dir``: moved to
-    :func:`replaced_dir` when it holds a finished run of another config hash than ``run_dir``'s
-    (returns where), deleted otherwise (a failure, or the same settings run again)."""
+    :func:`replaced_dir` when it holds a finished run of another config hash than ``run_dir``'s,
+    deleted otherwise (a failure, or the same settings run again)."""
     old = finished_hash(previous)
     if old is None or old == finished_hash(run_dir):
         shutil.rmtree(previous, ignore_errors=True)
-        return None
+        return
     kept = replaced_dir(run_dir, old)
     kept.parent.mkdir(parents=True, exist_ok=True)
     if kept.exists():  # an earlier run of the same settings, replaced before: this one is newer
         shutil.rmtree(kept)
     os.replace(previous, kept)
-    return kept
 
 
 def recover(run_dir: Path) -> None:
@@ -89,16 +88,17 @@ def begin(run_dir: Path) -> Path:
     return stage
 
 
-def commit(run_dir: Path, stage: Path) -> Path | None:
+def commit(run_dir: Path, stage: Path) -> None:
     """Swap the attempt ``stage`` in as ``run_dir``.  The old ``run_dir`` is deleted after, unless it
-    holds a finished run of other settings: that one moves to :func:`replaced_dir`, and its new place
-    is returned."""
+    holds a finished run of other settings: that one moves to :func:`replaced_dir` (an older run
+    of those same settings there gives way to it)."""
     run_dir = Path(run_dir)
     previous = _previous_dir(run_dir)
     if run_dir.exists():
         os.replace(run_dir, previous)
     os.replace(stage, run_dir)
-    return _retire(run_dir, previous) if previous.exists() else None
+    if previous.exists():
+        _retire(run_dir, previous)
 
 
 def keep_failure(run_dir: Path, stage: Path) -> Path:

@@ -44,9 +44,9 @@ class RunResult:
     Attributes:
         run_id: folder name under ``runs/``.
         variant: the row this run belongs to (table rows, legend entries): its sweep variant's label
-            and, for a grid over settings other than the dataset and the seed, the run's values of
-            those (see :func:`method_label`), so that only runs that differ in scene or seed share
-            a table cell.
+            and, for a grid over settings other than the scene and the seed, the run's values of
+            those (see :func:`method_label`), so that only runs that differ in seed share a table
+            cell.
         scene: the scene name (table columns).
         sweep_index: position of the run in the sweep; orders the methods.
         metrics: ``{section: {metric: value}}`` for the protocols the run evaluated and, when its
@@ -175,11 +175,16 @@ def _read_results(path: Path) -> dict[str, Any]:
     return data
 
 
+SCENE_KEYS = ("dataset.scene", "dataset.path", "dataset.root", "dataset.name")
+"""Grid keys that choose the sequence, whose name is a table's column."""
+
+
 def method_label(variant: str, grid: dict[str, Any] | None) -> str:
     """``variant`` followed by the run's grid values that make it another method: every grid key but
-    the seed (runs of several seeds are averaged) and ``dataset.*`` (the scene, a table's columns).
-    E.g. ``"tsdf (mapper.voxels=32)"``; the label alone without such a grid."""
-    settings = [f"{key}={value}" for key, value in (grid or {}).items() if key != "seed" and not key.startswith("dataset.")]
+    the seed (runs of several seeds are averaged) and those that choose the scene (a table's
+    columns, :data:`SCENE_KEYS`); ``dataset.frames`` or ``dataset.width`` make rows, as they do not
+    change a scene's name.  E.g. ``"tsdf (mapper.voxels=32)"``; the label alone without such a grid."""
+    settings = [f"{key}={value}" for key, value in (grid or {}).items() if key != "seed" and key not in SCENE_KEYS]
     return f"{variant} ({', '.join(settings)})" if settings else variant
 
 

@@ -248,7 +248,7 @@ def test_an_inverted_transforms_depth_scale_stops_the_run_naming_the_key(transfo
     config = dict(name="transforms", path=str(transforms_copy))
     # 5000 PNG units per metre, TUM's way of saying it, where the key means metres per unit
     with pytest.raises(DataError, match=r"frame 0: median depth .* m with 0.0002 PNG units per metre, from "
-                                        r"dataset.depth_scale \(metres per PNG unit; 0: millimetres\): the depth scale is wrong"):
+                                        r"dataset.depth_scale = 5000 \(metres per PNG unit; 0: millimetres\): the depth scale is wrong"):
         build("dataset", TransformsConfig(**config, depth_scale=5000.0))
     assert build("dataset", TransformsConfig(**config, depth_scale=1.0 / 6553.5)).ground_truth.depth(0).max() > 0
 

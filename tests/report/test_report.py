@@ -11,7 +11,7 @@ import pytest
 
 from nerfslam.report import write_report
 from nerfslam.atomic import atomic_write
-from nerfslam.report.collect import collect_runs
+from nerfslam.report.collect import collect_runs, method_label
 from nerfslam.report.plots import convergence_figure, mean_curve
 
 CSV_HEADER = "Iter,Dt,PSNR,L1,SSIM,HeldOut_PSNR,HeldOut_L1,HeldOut_SSIM,ATE_cm,Keyframes,Frames,Loss"
@@ -124,6 +124,8 @@ def test_a_grid_over_settings_makes_rows_and_one_over_seeds_is_averaged(tmp_path
     assert train[("tsdf (mapper.voxels=32)", "Depth L1")][0] == "11.00"  # its two seeds, not all four runs
     assert train[("tsdf (mapper.voxels=96)", "Depth L1")][0] == "**5.00**"
     assert "tsdf (mapper.voxels=96)" in (exp / "table.csv").read_text()
+    # a sequence setting that keeps the scene's name makes rows too; the keys that choose it do not
+    assert method_label("ours", {"dataset.scene": "office", "dataset.frames": 100, "seed": 1}) == "ours (dataset.frames=100)"
 
 
 def test_latex_table(experiment):

@@ -122,7 +122,7 @@ class TransformsDataset(Sequence):
             scale_from = f"{path} integer_depth_scale (metres per PNG unit)"
         else:
             metres_per_unit = config.depth_scale or 0.001
-            scale_from = "dataset.depth_scale (metres per PNG unit; 0: millimetres)"
+            scale_from = f"dataset.depth_scale = {config.depth_scale:g} (metres per PNG unit; 0: millimetres)"
         if not metres_per_unit > 0:
             raise DataError(f"{path}: integer_depth_scale must be positive, got {metres_per_unit}")
         files = FrameFiles(rgb, depth if any(d is not None for d in depth) else None,

@@ -175,12 +175,19 @@ def _associate(root: Path, tolerance: float) -> tuple[np.ndarray, list[Path], li
     if associations.is_file():
         stamps, rows = _read_list(associations, 4)
         log.info("%s: frames paired as associations.txt lists them (%d pairs)", root, len(rows))
-        far = sum(abs(float(r[2]) - float(r[0])) > tolerance for r in rows)
+        try:
+            far = sum(abs(float(r[2]) - float(r[0])) > tolerance for r in rows)
+        except ValueError as err:
+            raise DataError(f"{associations}: a depth timestamp is not a number ({err})") from None
         if far:
             log.warning("%s: %d of %d pairs are more than %g s apart (dataset.associate_tolerance); used as listed",
                         associations, far, len(rows), tolerance)
-        if (root / "rgb.txt").is_file():
-            listed = {r[1] for r in _read_list(root / "rgb.txt", 2)[1]}
+        try:
+            listed = {r[1] for r in _read_list(root / "rgb.txt", 2)[1]} if (root / "rgb.txt").is_file() else None
+        except DataError as err:  # associations.txt is what is read; a broken rgb.txt only loses the check
+            log.warning("%s (not used: associations.txt pairs the frames)", err)
+            listed = None
+        if listed is not None:
             unlisted = sum(r[1] not in listed for r in rows)
             if unlisted:
                 log.warning("%s pairs %d frames, %d of them not in rgb.txt (which lists %d): associations.txt is "
