@@ -84,7 +84,13 @@ def dataset_config(format_name: str, path: Path, options: list[str]):
             valid = ", ".join(sorted(set(fields) - {"name", "path"}))
             raise ConfigError(f"--set {option!r}: expected KEY=VALUE with KEY one of {valid}")
         default = fields[key].default
-        values[key] = type(default)(value) if isinstance(default, (int, float)) and not isinstance(default, bool) else value
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            try:
+                value = type(default)(value)
+            except ValueError:
+                raise ConfigError(f"--set {option!r}: dataset.{key} takes {'a whole number' if isinstance(default, int) else 'a number'}, "
+                                  f"got {value!r}") from None
+        values[key] = value
     return config_cls(**values)
 
 

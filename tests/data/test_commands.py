@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from nerfslam.config.errors import ConfigError
 from nerfslam.data.commands import add_data_commands
 
 
@@ -57,3 +58,5 @@ def test_preview_options_may_be_written_as_run_overrides(tiny_scene):
     assert dataset_config("replica", tiny_scene, ["dataset.width=32", "stride=2"]) == \
         dataset_config("replica", tiny_scene, ["width=32", "dataset.stride=2"])
     assert dataset_config("replica", tiny_scene, ["dataset.width=32"]).width == 32
+    with pytest.raises(ConfigError, match=r"--set 'width=abc': dataset.width takes a whole number, got 'abc'"):
+        dataset_config("replica", tiny_scene, ["width=abc"])
