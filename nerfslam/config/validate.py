@@ -56,8 +56,13 @@ def build_dataclass(cls: type, data: dict[str, Any], prefix: str, origins: Origi
 
 
 def _origin(origins: Origins, dotted: str) -> str:
+    """Where the value at ``dotted`` was set: its own origin, else that of the keys a mapping given
+    for it set (``trainer.max_steps={x: 1}`` on the command line), else its nearest parent's."""
     if dotted in origins:
         return origins[dotted]
+    own = [o for k, o in origins.items() if k.startswith(dotted + ".")]
+    if own:
+        return own[0]
     parts = dotted.split(".")
     for n in range(len(parts) - 1, 0, -1):
         parent = ".".join(parts[:n])

@@ -108,6 +108,12 @@ def test_unknown_key_from_command_line(tmp_path):
         load_experiment(exp, ["mapper.rat=0.1"])
 
 
+def test_a_mapping_given_on_the_command_line_for_a_number_is_blamed_on_the_command_line(tmp_path):
+    exp = write(tmp_path / "e.yaml", TOY + "trainer: {max_time_s: 5}\n")  # another trainer key from the file
+    with pytest.raises(ConfigError, match=r"trainer\.max_steps: expected int, got \{'x': 1\} \(dict\) \(from command line\)"):
+        load_experiment(exp, ["trainer.max_steps={x: 1}"])
+
+
 def test_wrong_type_names_key_and_expected_type(tmp_path):
     exp = write(tmp_path / "e.yaml", TOY)
     with pytest.raises(ConfigError, match=r"trainer\.max_steps: expected int, got 'many'"):
