@@ -262,7 +262,9 @@ class Sequence:
         raise :class:`DataError` naming that scale's key when the median is implausible (see
         :data:`PLAUSIBLE_MEDIAN_DEPTH_M`): a wrong unit must not run to a table of kilometres."""
         files = self._files
-        first = next((int(k) for k in self.native_indices if files.depth is not None and files.depth[k] is not None), None)
+        if files.depth is None:
+            return
+        first = next((int(k) for k in self.native_indices if files.depth[k] is not None), None)
         if first is None:
             return
         try:

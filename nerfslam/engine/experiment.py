@@ -37,11 +37,11 @@ def is_finished(spec: RunSpec, run_dir: Path) -> bool:
 
 def replaced_note(spec: RunSpec, run_dir: Path) -> str:
     """What running ``spec`` does to a finished run of other settings in ``run_dir``, or ``""``."""
-    old = run_folder.finished_hash(run_dir)
-    if old is None or old == spec.config_hash:
+    kept = run_folder.replaced_by(run_dir, spec.config_hash)
+    if kept is None:
         return ""
-    return (f"its settings changed since its finished run (hash {old} -> {spec.config_hash}); that run is "
-            f"kept in {run_folder.replaced_dir(run_dir, old)} once the new one finishes (replacing one of "
+    return (f"its settings changed since its finished run (hash {run_folder.finished_hash(run_dir)} -> "
+            f"{spec.config_hash}); that run is kept in {kept} once the new one finishes (replacing one of "
             f"the same settings kept there before)")
 
 

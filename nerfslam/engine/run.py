@@ -68,9 +68,6 @@ class ThreadsBackAfterTracking(Callback):
 class _OneLine(logging.Formatter):
     """A record's message alone, its traceback left to log.txt and error.txt."""
 
-    def formatException(self, ei) -> str:  # noqa: N802 (logging's name)
-        return ""
-
     def format(self, record: logging.LogRecord) -> str:
         record = logging.makeLogRecord({**record.__dict__, "exc_info": None, "exc_text": None, "stack_info": None})
         return super().format(record)
@@ -149,10 +146,9 @@ def run(spec: RunSpec, run_dir: Path, run_index: int = 0, run_count: int = 1,
             raise RuntimeError(f"the final evaluation failed:\n{state.final_evaluation_error}\n"
                                f"{state.final_metrics['evaluation_error']}; results.json written with status partial")
         log.info("results written to %s", final_dir / "results.json")
-        replaced = run_folder.finished_hash(final_dir)
-        if replaced not in (None, spec.config_hash):
-            log.warning("run %s: the finished run it replaces (config hash %s, other settings) moves to %s",
-                        spec.run_id, replaced, run_folder.replaced_dir(final_dir, replaced))
+        kept = run_folder.replaced_by(final_dir, spec.config_hash)
+        if kept is not None:
+            log.warning("run %s: the finished run it replaces (other settings) moves to %s", spec.run_id, kept)
     except KeyboardInterrupt:
         log.warning("run %s interrupted", spec.run_id)
         raise

@@ -50,6 +50,13 @@ def replaced_dir(run_dir: Path, config_hash: str) -> Path:
     return run_dir.parent.parent / "replaced" / f"{run_dir.name}-{config_hash}"
 
 
+def replaced_by(run_dir: Path, config_hash: str) -> Path | None:
+    """Where the finished run in ``run_dir`` goes once a run of ``config_hash`` finishes there: its
+    :func:`replaced_dir` when its own hash differs, None when there is none or it is the same."""
+    old = finished_hash(run_dir)
+    return None if old in (None, config_hash) else replaced_dir(run_dir, old)
+
+
 def _retire(run_dir: Path, previous: Path) -> None:
     """Dispose of ``previous``, the folder a swap put aside for the new ``run_dir``: moved to
     :func:`replaced_dir` when it holds a finished run of another config hash than ``run_dir``'s,
